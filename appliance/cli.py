@@ -1,0 +1,140 @@
+"""The ``appliance`` command. Errors of the ApplianceError family are printed as
+one clear message (no traceback) with exit code 2."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from .errors import ApplianceError
+
+
+def _config(args):
+    from .config import load_config
+
+    return load_config(getattr(args, "config", None))
+
+
+def cmd_config_check(args) -> int:
+    from .config import load_config
+
+    cfg = load_config(args.file)
+    print(f"{args.file}: ok (box {cfg.box!r}, source {cfg.source.type}, "
+          f"detector {cfg.detector.type}, {len(cfg.render.viewpoints)} viewpoint(s))")
+    return 0
+
+
+def cmd_snapshot(args) -> int:
+    """Render one frame set of the simulated box to a PNG contact sheet."""
+    import cv2
+    import numpy as np
+
+    from .runtime import build_rig
+    from .sim import Simulator
+    from .sim.motion import BeanDrop
+
+    cfg = _config(args)
+    rig = build_rig(cfg)
+    sim = Simulator(rig)
+    fs = sim.render(BeanDrop(seed=cfg.sim.seed, marker=cfg.sim.marker).scene(args.time))
+    ims = [v.image for v in fs.views]
+    cols = 5 if len(ims) > 4 else len(ims)
+    while len(ims) % cols:
+        ims.append(np.zeros_like(ims[0]))
+    sheet = np.vstack([np.hstack(ims[i:i + cols]) for i in range(0, len(ims), cols)])
+    if args.scale != 1:
+        sheet = cv2.resize(sheet, None, fx=args.scale, fy=args.scale, interpolation=cv2.INTER_AREA)
+    cv2.imwrite(args.out, sheet)
+    print(f"wrote {args.out}: {len(rig)} views of the simulated box at t={args.time:.2f} s")
+    return 0
+
+
+def cmd_dataset_synth(args) -> int:
+    from .dataset import synth
+
+    counts = synth(Path(args.out), args.images, seed=args.seed, val_images=args.val_images)
+    print(f"wrote {args.out}: {counts}")
+    return 0
+
+
+def cmd_train(args) -> int:
+    import importlib.util
+
+    if importlib.util.find_spec("ultralytics") is None:  # hand over to the training venv
+        train_bin = Path(__file__).resolve().parents[1] / ".venv-train" / "bin" / "appliance"
+        if train_bin.exists() and Path(sys.executable).resolve() != train_bin.parent / "python":
+            os.execv(str(train_bin), [str(train_bin), *sys.argv[1:]])
+    from .train import export, sha256, train
+
+    best = train(Path(args.data), Path(args.run), hours=args.hours, epochs=args.epochs,
+                 imgsz=args.imgsz, batch=args.batch, scale=args.scale, seed=args.seed)
+    if args.export:
+        out = export(best, Path(args.export))
+        print(f"exported {out} sha256 {sha256(out)}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="appliance", description="EasyVis real-time 3D visualization appliance")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def add(name, func, help_):
+        sp = sub.add_parser(name, help=help_, description=help_)
+        sp.set_defaults(func=func)
+        return sp
+
+    def with_config(sp):
+        sp.add_argument("--config", "-c", help="appliance config TOML (default config/box-5cam.toml)")
+        return sp
+
+    c = add("config", None, "check configuration files")
+    csub = c.add_subparsers(dest="config_command", required=True, metavar="ACTION")
+    cc = csub.add_parser("check", help="validate a config file")
+    cc.add_argument("file")
+    cc.set_defaults(func=cmd_config_check)
+
+    s = with_config(add("snapshot", cmd_snapshot, "render one frame set of the simulated box to a PNG"))
+    s.add_argument("--out", default="snapshot.png")
+    s.add_argument("--time", type=float, default=2.0, help="time in the bean-drop clip, s")
+    s.add_argument("--scale", type=float, default=0.5)
+
+    d = add("dataset", None, "make training data")
+    dsub = d.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")
+    ds = dsub.add_parser("synth", help="render an ST-Pose-style dataset (Ultralytics pose format)")
+    ds.add_argument("--out", required=True)
+    ds.add_argument("--images", type=int, default=3000)
+    ds.add_argument("--val-images", type=int, default=300)
+    ds.add_argument("--seed", type=int, default=0)
+    ds.set_defaults(func=cmd_dataset_synth)
+
+    t = add("train", cmd_train, "train the pose model (needs the [train] extra) and export ONNX")
+    t.add_argument("--data", default="runs/dataset")
+    t.add_argument("--run", default="runs/train-t")
+    t.add_argument("--hours", type=float, default=1.5, help="wall-clock training budget")
+    t.add_argument("--epochs", type=int, default=100)
+    t.add_argument("--imgsz", type=int, default=320)
+    t.add_argument("--batch", type=int, default=16)
+    t.add_argument("--scale", choices=["t", "n"], default="t")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--export", default="", help="also export best.pt to this ONNX path")
+
+    from . import cli_more
+
+    cli_more.register(add, with_config)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ApplianceError as exc:
+        print(f"appliance: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,94 @@
+"""Appliance configuration: pydantic models split by domain, loaded from TOML.
+
+``load_config(path)`` raises ConfigError naming the file, the key path and what
+is allowed, e.g. ``box.toml: detector.providers.0: Input should be
+'TensorrtExecutionProvider', 'CUDAExecutionProvider' or 'CPUExecutionProvider'``.
+Relative paths in a config are relative to the config file's folder.
+"""
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from ..errors import ConfigError
+from .base import Strict
+from .cameras import Calibration, FakeSource, ReplaySource, Sim, Source, UsbArray, V4L2Camera, V4L2Source
+from .models import Detector, Pipeline, Reconstruct, Render, Viewpoint, Zenoh
+
+REPO = Path(__file__).resolve().parents[2]
+DEFAULT_CONFIG = REPO / "config" / "box-5cam.toml"
+
+
+class ApplianceConfig(Strict):
+    box: str = "box0"
+    source: Source = Source()
+    sim: Sim = Sim()
+    calibration: Calibration = Calibration()
+    detector: Detector = Detector()
+    reconstruct: Reconstruct = Reconstruct()
+    render: Render = Render()
+    zenoh: Zenoh = Zenoh()
+    pipeline: Pipeline = Pipeline()
+
+    def resolve(self, path: str) -> Path:
+        """A path from the config, relative to the config file's folder (or the repo)."""
+        p = Path(path)
+        if p.is_absolute():
+            return p
+        base = Path(getattr(self, "_base_dir", REPO))
+        cand = base / p
+        return cand if cand.exists() or not (REPO / p).exists() else REPO / p
+
+
+def _fmt_loc(loc: tuple) -> str:
+    return ".".join(str(p) for p in loc) or "(top level)"
+
+
+def load_config(path: str | Path | None = None) -> ApplianceConfig:
+    path = Path(path) if path else DEFAULT_CONFIG
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found (the default is {DEFAULT_CONFIG})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    return parse_config(data, path)
+
+
+def parse_config(data: dict, path: str | Path = "<config>") -> ApplianceConfig:
+    try:
+        cfg = ApplianceConfig.model_validate(data)
+    except ValidationError as exc:
+        lines = []
+        for err in exc.errors():
+            msg = err["msg"]
+            if err["type"] == "extra_forbidden":
+                parent = err["loc"][:-1]
+                allowed = _allowed_keys(parent)
+                msg = f"unknown key; allowed here: {', '.join(allowed)}"
+            lines.append(f"{path}: {_fmt_loc(err['loc'])}: {msg}")
+        raise ConfigError("\n".join(lines)) from None
+    object.__setattr__(cfg, "_base_dir", str(Path(path).resolve().parent) if Path(path).exists() else str(REPO))
+    return cfg
+
+
+def _allowed_keys(loc: tuple) -> list[str]:
+    model: type[Strict] | None = ApplianceConfig
+    for part in loc:
+        if isinstance(part, int) or model is None:
+            continue
+        field = model.model_fields.get(part)
+        if field is None:
+            return []
+        ann = field.annotation
+        args = getattr(ann, "__args__", ())
+        model = next((a for a in (ann, *args) if isinstance(a, type) and issubclass(a, Strict)), None)
+    return sorted(model.model_fields) if model else []
+
+
+__all__ = ["ApplianceConfig", "load_config", "parse_config", "DEFAULT_CONFIG", "REPO",
+           "Calibration", "FakeSource", "ReplaySource", "Sim", "Source", "UsbArray",
+           "V4L2Camera", "V4L2Source", "Detector", "Pipeline", "Reconstruct", "Render",
+           "Viewpoint", "Zenoh"]

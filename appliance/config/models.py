@@ -1,0 +1,71 @@
+"""Detector, reconstruction, rendering, publishing and loop settings."""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, field_validator
+
+from .base import Strict
+
+
+class Detector(Strict):
+    type: Literal["onnx", "oracle"] = "onnx"
+    model: str = "models/easyvis-pose.onnx"
+    providers: list[Literal["TensorrtExecutionProvider", "CUDAExecutionProvider",
+                            "CPUExecutionProvider"]] = ["CPUExecutionProvider"]
+    conf_threshold: float = Field(0.35, gt=0, lt=1)
+    iou_threshold: float = Field(0.6, gt=0, lt=1)
+    kpt_conf_threshold: float = Field(0.3, ge=0, lt=1)
+    threads: int = Field(2, ge=1, le=64)
+    # OKS per-keypoint constants k_i: jaw, jaw, wrist, shaft (paper eq. 7)
+    oks_sigmas: list[float] = [0.025, 0.025, 0.025, 0.05]
+
+
+class Reconstruct(Strict):
+    reject_threshold_px: float = Field(8.0, gt=0)
+    min_views: int = Field(2, ge=2)
+    association_threshold_px: float = Field(15.0, gt=0)
+    smoothing: bool = True
+    one_euro_min_cutoff_hz: float = Field(3.0, gt=0)
+    one_euro_beta: float = Field(0.05, ge=0)
+    hold_ms: float = Field(300.0, ge=0)
+
+
+class Viewpoint(Strict):
+    name: str
+    eye: tuple[float, float, float]
+    target: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    fov_deg: float = Field(60.0, gt=5, lt=170)
+    width: int = Field(640, ge=16, le=4096)
+    height: int = Field(480, ge=16, le=4096)
+
+    @field_validator("name")
+    @classmethod
+    def _keyable(cls, v: str) -> str:
+        if not v or any(c in v for c in "/*$# ?"):
+            raise ValueError("a viewpoint name must be non-empty, without / * $ # ? or spaces "
+                             "(it becomes a Zenoh key)")
+        return v
+
+
+class Render(Strict):
+    background: str = "sim"     # "sim" = the simulated box, or a PLY/OBJ/GLB path
+    viewpoints: list[Viewpoint] = [Viewpoint(name="side", eye=(0.0, -260.0, 120.0),
+                                             target=(0.0, 0.0, 20.0))]
+    backprojection: bool = False  # also render each real camera's overlay (Fig. 6)
+    jpeg_quality: int = Field(80, ge=10, le=100)
+
+
+class Zenoh(Strict):
+    mode: Literal["peer", "client"] = "peer"
+    listen: list[str] = ["tcp/127.0.0.1:7447"]
+    connect: list[str] = []
+    multicast_scouting: bool = False
+    prefix: str = "easyvis"
+
+
+class Pipeline(Strict):
+    budget_ms: float = Field(33.3, gt=0)
+    stats_interval_s: float = Field(1.0, gt=0)
+    warmup_frames: int = Field(10, ge=0)

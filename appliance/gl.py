@@ -1,0 +1,49 @@
+"""The off-screen OpenGL context (moderngl on EGL, Mesa's llvmpipe on a box without GPU).
+
+Creating a context is the one place where a missing system library shows up;
+the error names the Debian package that provides it.
+"""
+from __future__ import annotations
+
+import threading
+
+import moderngl
+
+from .errors import RenderError
+
+# (fragment of the EGL/GL error, the apt package that fixes it)
+_MISSING = [
+    ("libGL.so", "libgl1"),
+    ("libEGL.so", "libegl1"),
+    ("found 0 devices", "libegl-mesa0"),
+    ("eglInitialize failed", "libgl1-mesa-dri"),
+    ("swrast", "libgl1-mesa-dri"),
+]
+_lock = threading.Lock()
+_shared: moderngl.Context | None = None
+
+
+def create_context() -> moderngl.Context:
+    """A new standalone EGL context (OpenGL 3.3 core)."""
+    try:
+        return moderngl.create_standalone_context(backend="egl", require=330)
+    except Exception as exc:  # moderngl raises plain Exception subclasses here
+        text = str(exc)
+        for fragment, package in _MISSING:
+            if fragment in text:
+                raise RenderError(
+                    f"cannot create the off-screen EGL context: {text.strip()}; "
+                    f"install the Mesa package with `apt-get install {package}` "
+                    f"(all of: libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri)") from None
+        raise RenderError(f"cannot create the off-screen EGL context: {text.strip()} "
+                          f"(check Mesa: apt-get install libegl1 libgl1 libegl-mesa0 "
+                          f"libgl1-mesa-dri)") from None
+
+
+def shared_context() -> moderngl.Context:
+    """One process-wide context for callers that do not need their own thread."""
+    global _shared
+    with _lock:
+        if _shared is None:
+            _shared = create_context()
+        return _shared

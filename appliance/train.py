@@ -1,0 +1,103 @@
+"""Train the YOLOv8-Pose model offline with Ultralytics (the ``[train]`` extra), export ONNX.
+
+Everything stays inside the run folder: Ultralytics' settings dir, a local font
+(its dataset check would download Arial otherwise), matplotlib's cache. No
+pretrained weights: the model is built from a YAML with our own scale and
+trained from scratch on the synthetic dataset. ``resume`` continues from the
+run's ``last.pt``.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+from .errors import ApplianceError
+
+# [depth, width, max_channels]; "t" is ours (about 0.9 M parameters), "n" is stock.
+SCALES = {"t": [0.33, 0.125, 1024], "n": [0.33, 0.25, 1024]}
+
+
+def _offline_env(run: Path) -> None:
+    cfg = run / "ultralytics-config"
+    (cfg / "Ultralytics").mkdir(parents=True, exist_ok=True)
+    for font in (cfg / "Ultralytics" / "Arial.ttf", cfg / "Arial.ttf"):
+        if not font.exists():
+            import importlib.util
+
+            mpl = Path(importlib.util.find_spec("matplotlib").origin).parent
+            shutil.copy(mpl / "mpl-data" / "fonts" / "ttf" / "DejaVuSans.ttf", font)
+    os.environ.update(YOLO_OFFLINE="1", YOLO_CONFIG_DIR=str(cfg), MPLCONFIGDIR=str(run / "mpl"),
+                      YOLO_VERBOSE="True")
+
+
+def model_yaml(run: Path, scale: str) -> Path:
+    """Write yolov8-pose with only our scale (the name must not let Ultralytics guess one)."""
+    import ultralytics
+
+    src = Path(ultralytics.__file__).parent / "cfg" / "models" / "v8" / "yolov8-pose.yaml"
+    lines, out, skip = src.read_text().splitlines(), [], False
+    for line in lines:
+        if line.startswith("scales:"):
+            out += ["scales:", f"  {scale}: {SCALES[scale]}"]
+            skip = True
+            continue
+        if skip and line.startswith("  "):
+            continue
+        skip = False
+        out.append(line)
+    path = run / f"easyvis-pose-{scale}.yaml"
+    path.write_text("\n".join(out) + "\n")
+    return path
+
+
+def train(data: Path, run: Path, hours: float = 1.5, epochs: int = 100, imgsz: int = 320,
+          batch: int = 16, scale: str = "t", workers: int = 2, seed: int = 0) -> Path:
+    """Train (or resume) and return the best checkpoint."""
+    data, run = Path(data).resolve(), Path(run).resolve()
+    run.mkdir(parents=True, exist_ok=True)
+    _offline_env(run)  # before the import: Ultralytics reads its settings dir at import
+    try:
+        from ultralytics import YOLO
+    except ImportError:
+        raise ApplianceError("appliance train needs the training extra: run "
+                             "`deploy/bootstrap.sh --train` (it makes .venv-train) and use "
+                             ".venv-train/bin/appliance train") from None
+    if not (data / "data.yaml").exists():
+        raise ApplianceError(f"{data}: no data.yaml; make the dataset with "
+                             f"`appliance dataset synth --out {data}`")
+    last = run / "train" / "weights" / "last.pt"
+    t0 = time.time()
+    if last.exists():
+        model = YOLO(str(last))
+        model.train(resume=True)
+    else:
+        model = YOLO(str(model_yaml(run, scale)), task="pose")
+        model.train(data=str(data / "data.yaml"), epochs=epochs, time=hours, imgsz=imgsz,
+                    batch=batch, workers=workers, device="cpu", project=str(run), name="train",
+                    exist_ok=True, plots=False, amp=False, seed=seed, deterministic=False,
+                    cache="ram", patience=1000, verbose=True)
+    best = run / "train" / "weights" / "best.pt"
+    (run / "train_time.json").write_text(json.dumps({"seconds": time.time() - t0}))
+    return best
+
+
+def export(weights: Path, out: Path, imgsz: tuple[int, int] = (256, 320)) -> Path:
+    """Export to ONNX with dynamic batch (5 or 10 views per call) and copy to ``out``."""
+    from ultralytics import YOLO
+
+    _offline_env(Path(weights).resolve().parents[2])
+    model = YOLO(str(weights))
+    path = Path(model.export(format="onnx", imgsz=list(imgsz), dynamic=True, simplify=True,
+                             opset=17, device="cpu"))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copy(path, out)
+    return out
+
+
+def sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()

@@ -1,0 +1,198 @@
+"""Multi-view triangulation (paper eq. 3-5), view rejection, shaft direction (eq. 1-2).
+
+Shapes: V views, N points. ``uv`` is (V, N, 2) in *undistorted* pixels unless a
+function says otherwise; NaN marks a view that did not see a point. Projection
+matrices ``P`` are (V, 3, 4). World units are millimetres.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import GeometryError
+
+
+def _check(P: np.ndarray, uv: np.ndarray, weights: np.ndarray | None):
+    P = np.asarray(P, dtype=float)
+    uv = np.asarray(uv, dtype=float)
+    if P.ndim != 3 or P.shape[1:] != (3, 4):
+        raise GeometryError(f"projection matrices: expected shape (V, 3, 4), got {P.shape}")
+    if uv.ndim != 3 or uv.shape[-1] != 2:
+        raise GeometryError(f"points: expected shape (V, N, 2) = views x points x xy, got {uv.shape}")
+    if uv.shape[0] != P.shape[0]:
+        raise GeometryError(f"points: {uv.shape[0]} views given for {P.shape[0]} cameras")
+    if weights is not None:
+        weights = np.asarray(weights, dtype=float)
+        if weights.shape == (uv.shape[0],):
+            weights = np.repeat(weights[:, None], uv.shape[1], axis=1)
+        if weights.shape != uv.shape[:2]:
+            raise GeometryError(f"weights: expected shape (V,) or (V, N) = {uv.shape[:2]}, "
+                                f"got {weights.shape}")
+    return P, uv, weights
+
+
+def dlt(P: np.ndarray, uv: np.ndarray, weights: np.ndarray | None = None,
+        iterations: int = 2) -> np.ndarray:
+    """Triangulate (V, N, 2) undistorted pixels -> (N, 3) world points.
+
+    For each view the rows H_i M_i of eq. 3 are stacked into G (eq. 5); X is the
+    right singular vector of G's smallest singular value. A row's algebraic
+    residual is the pixel residual times the point's depth in that view, so the
+    rows are divided by the depth of the previous solution (``iterations``
+    re-solves): the result is then, to first order, the least-squares solution
+    in pixels. Each view's rows are also scaled by its weight (e.g. keypoint
+    confidence). Points seen in fewer than two views are NaN.
+    """
+    P, uv, w = _check(P, uv, weights)
+    seen = np.all(np.isfinite(uv), axis=-1)  # (V, N)
+    if w is not None:
+        seen &= np.isfinite(w) & (w > 0)
+    # Condition the world frame: centre on the cameras, 100 mm units.
+    centers = np.array([_center(p) for p in P])
+    c = centers.mean(axis=0) if np.all(np.isfinite(centers)) else np.zeros(3)
+    T = np.eye(4)
+    T[:3, :3] *= 100.0
+    T[:3, 3] = c
+    Pn = P @ T
+    Pn = Pn / np.linalg.norm(Pn[:, 2, :3], axis=1)[:, None, None]  # m3 . X = depth / 100
+    x = np.where(seen, uv[..., 0], 0.0)
+    y = np.where(seen, uv[..., 1], 0.0)
+    r1 = x[..., None] * Pn[:, None, 2, :] - Pn[:, None, 0, :]  # (V, N, 4)
+    r2 = y[..., None] * Pn[:, None, 2, :] - Pn[:, None, 1, :]
+    scale = seen.astype(float)
+    if w is not None:
+        scale = scale * np.where(seen, w, 0.0)
+    depth = np.ones_like(scale)
+    for it in range(iterations + 1):
+        s = (scale / depth)[..., None]
+        G = np.concatenate([r1 * s, r2 * s], axis=0).transpose(1, 0, 2)  # (N, 2V, 4)
+        # smallest eigenvector of G^T G (4x4): much cheaper than a batched SVD of G
+        _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", G, G))
+        Yh = vecs[:, :, 0]
+        if it < iterations:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                d = np.einsum("vj,nj->vn", Pn[:, 2, :], Yh / Yh[:, 3:4])
+            depth = np.where(np.isfinite(d) & (d > 1e-3), d, 1.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        Y = Yh[:, :3] / Yh[:, 3:4]
+    X = Y * 100.0 + c
+    X[seen.sum(axis=0) < 2] = np.nan
+    return X
+
+
+def _center(P: np.ndarray) -> np.ndarray:
+    """Camera centre of a (3, 4) projection matrix (its right null vector)."""
+    M = P[:, :3]
+    try:
+        return -np.linalg.solve(M, P[:, 3])
+    except np.linalg.LinAlgError:
+        return np.full(3, np.nan)
+
+
+def project(P: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """(V, 3, 4) x (N, 3) -> (V, N, 2) undistorted pixels."""
+    Xh = np.concatenate([X, np.ones((len(X), 1))], axis=1)
+    p = np.einsum("vij,nj->vni", P, Xh)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return p[..., :2] / p[..., 2:3]
+
+
+@dataclass(frozen=True)
+class Triangulation:
+    """Result of robust triangulation.
+
+    X: (N, 3) world mm (NaN where fewer than two views agree).
+    used: (V, N) bool, the views each point was finally solved from.
+    error_px: (V, N) reprojection distance of every *observed* view (NaN if unseen).
+    """
+
+    X: np.ndarray
+    used: np.ndarray
+    error_px: np.ndarray
+
+
+def triangulate_robust(P: np.ndarray, uv: np.ndarray, weights: np.ndarray | None = None,
+                       threshold_px: float = 8.0, min_views: int = 2) -> Triangulation:
+    """DLT with view rejection: while a point's worst reprojection error exceeds
+    ``threshold_px``, drop the one view whose removal best fits the rest (leave-
+    one-out: a single bad view can pull the all-view solution so far that a good
+    view shows the largest error), keeping at least ``min_views``."""
+    P, uv, w = _check(P, uv, weights)
+    if min_views < 2:
+        raise GeometryError(f"min_views must be at least 2, got {min_views}")
+    V, N = uv.shape[:2]
+    used = np.all(np.isfinite(uv), axis=-1)
+    if w is not None:
+        used &= np.isfinite(w) & (w > 0)
+
+    def solve(mask):
+        return dlt(P, np.where(mask[..., None], uv, np.nan), w)
+
+    def worst(X, mask):
+        err = np.linalg.norm(project(P, X) - uv, axis=-1)
+        return np.where(mask, err, -np.inf).max(axis=0)
+
+    X = solve(used)
+    for _ in range(max(0, V - min_views)):
+        bad = (worst(X, used) > threshold_px) & (used.sum(axis=0) > min_views)
+        if not bad.any():
+            break
+        idx = np.nonzero(bad)[0]
+        best_err = np.full(len(idx), np.inf)
+        best_view = np.zeros(len(idx), int)
+        sub = used[:, idx]
+        for v in range(V):
+            trial = sub.copy()
+            trial[v] = False
+            Xt = dlt(P[:, :, :], np.where(trial[..., None], uv[:, idx], np.nan),
+                     None if w is None else w[:, idx])
+            e = np.linalg.norm(project(P, Xt) - uv[:, idx], axis=-1)
+            e = np.where(trial, e, -np.inf).max(axis=0)
+            e[~sub[v]] = np.inf
+            better = e < best_err
+            best_err[better], best_view[better] = e[better], v
+        used[best_view, idx] = False
+        X = solve(used)
+    err = np.linalg.norm(project(P, X) - uv, axis=-1)
+    err[~np.all(np.isfinite(uv), axis=-1)] = np.nan
+    return Triangulation(X=X, used=used & np.isfinite(X[:, 0])[None, :], error_px=err)
+
+
+def shaft_direction(rays_wrist: np.ndarray, rays_shaft: np.ndarray,
+                    weights: np.ndarray | None = None) -> np.ndarray:
+    """Shaft axis direction from per-view viewing rays (eq. 1-2), up to sign.
+
+    rays_wrist, rays_shaft: (V, 3) world-frame rays from each camera centre through
+    the wrist and through the shaft keypoint (NaN rows = view unused). Each view's
+    plane normal n_i = r_w x r_a (eq. 1); u solves N u = 0 (eq. 2) as the right
+    singular vector of the smallest singular value. Needs two or more views with
+    distinct planes; returns (3,) unit vector, or NaN if underdetermined.
+    """
+    rw = np.asarray(rays_wrist, dtype=float)
+    ra = np.asarray(rays_shaft, dtype=float)
+    if rw.shape != ra.shape or rw.ndim != 2 or rw.shape[1] != 3:
+        raise GeometryError(f"shaft rays: expected two (V, 3) arrays, got {rw.shape} and {ra.shape}")
+    n = np.cross(rw, ra)
+    norm = np.linalg.norm(n, axis=1)
+    ok = np.isfinite(norm) & (norm > 1e-9)
+    if weights is not None:
+        wts = np.asarray(weights, dtype=float)
+        ok &= np.isfinite(wts) & (wts > 0)
+    if ok.sum() < 2:
+        return np.full(3, np.nan)
+    N = n[ok] / norm[ok, None]
+    if weights is not None:
+        N = N * wts[ok, None]
+    _, s, vt = np.linalg.svd(N)
+    if s.size >= 2 and s[1] < 1e-6:  # all planes coincide: no unique axis
+        return np.full(3, np.nan)
+    return vt[-1] / np.linalg.norm(vt[-1])
+
+
+def orient_shaft(u: np.ndarray, wrist: np.ndarray, shaft_point: np.ndarray) -> np.ndarray:
+    """Sign the axis ``u`` so it points from the shaft towards the wrist (the paper's
+    X_a -> X_w), using any 3D point on the shaft side (e.g. its triangulation)."""
+    if not np.all(np.isfinite(u)):
+        return u
+    return u if np.dot(wrist - shaft_point, u) >= 0 else -u

@@ -1,0 +1,98 @@
+"""A fake trocar array: replays a pre-rendered clip of frame sets at a frame rate.
+
+The clip (JPEG bytes per view, so a long clip stays small in memory) is made by
+the caller — the appliance renders it with its simulator — and looped. Like a
+real array it has per-camera clock offsets, timestamp jitter, dropped frames and
+a hardware-synced mode in which every view shares one exposure time.
+Frame set ``sequence`` n shows clip frame ``n % len(clip)``.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from .source import CameraInfo, Frame, FrameSet, SourceError
+
+
+class FakeTrocarArray:
+    """CameraSource over a clip: clip[i][v] is the JPEG (bytes) or BGR image of view v."""
+
+    def __init__(self, cameras: Sequence[str], clip: Sequence[Sequence[bytes | np.ndarray]],
+                 fps: float = 30.0, synced: bool = True, clock_offset_ns: dict[str, int] | None = None,
+                 jitter_ns: int = 0, drop_rate: float = 0.0, seed: int = 0, realtime: bool = True,
+                 size: tuple[int, int] = (640, 480), stalled: Sequence[str] = ()):
+        if not clip:
+            raise SourceError("fake array: the clip is empty; render at least one frame set")
+        if any(len(fs) != len(cameras) for fs in clip):
+            raise SourceError(f"fake array: every clip frame needs {len(cameras)} views")
+        self.cameras = tuple(cameras)
+        self.clip = clip
+        self.period_ns = int(1e9 / fps)
+        self.fps = fps
+        self.synced = synced
+        self.offsets = np.array([(clock_offset_ns or {}).get(c, 0) for c in self.cameras], np.int64)
+        self.jitter_ns = jitter_ns
+        self.drop_rate = drop_rate
+        self.realtime = realtime
+        self.size = size
+        self.stalled = set(stalled)  # cameras that deliver nothing (a dead view), settable live
+        self._rng = np.random.default_rng(seed)
+        self._seq = 0
+        self._t0: int | None = None
+        self._open = False
+        self._lock = threading.Lock()
+
+    def open(self) -> None:
+        self._open = True
+        self._t0 = time.monotonic_ns()
+        self._seq = 0
+
+    def close(self) -> None:
+        self._open = False
+
+    def describe(self) -> list[CameraInfo]:
+        return [CameraInfo(c, self.size[0], self.size[1], self.fps, device="fake", serial=f"FAKE{i:04d}")
+                for i, c in enumerate(self.cameras)]
+
+    def read(self, timeout_s: float = 1.0) -> FrameSet | None:
+        with self._lock:
+            if not self._open:
+                raise SourceError("fake array: read() before open()")
+            seq = self._seq
+            due = self._t0 + seq * self.period_ns
+            now = time.monotonic_ns()
+            if self.realtime and due > now:
+                if (due - now) / 1e9 > timeout_s:
+                    time.sleep(timeout_s)
+                    return None
+                time.sleep((due - now) / 1e9)
+            elif self.realtime and now - due > 2 * self.period_ns:
+                # a slow reader: skip ahead like a camera whose buffer overflowed
+                seq = (now - self._t0) // self.period_ns
+                due = self._t0 + seq * self.period_ns
+            self._seq = seq + 1
+            if not self.realtime:
+                due = max(due, time.monotonic_ns())
+            views = self.clip[seq % len(self.clip)]
+            frames, stamps = [], []
+            for v, cam in enumerate(self.cameras):
+                if cam in self.stalled or (self.drop_rate and self._rng.random() < self.drop_rate):
+                    frames.append(None)
+                    continue
+                t = due if self.synced else due + int(self.offsets[v])
+                if self.jitter_ns and not self.synced:
+                    t += int(self._rng.normal(0, self.jitter_ns))
+                img = views[v]
+                if isinstance(img, (bytes, bytearray, memoryview)):
+                    img = cv2.imdecode(np.frombuffer(img, np.uint8), cv2.IMREAD_COLOR)
+                frames.append(Frame(cam, img, t, seq))
+                stamps.append(t)
+            if not stamps:
+                return FrameSet(seq, due, self.cameras, tuple(frames), tuple(0 for _ in frames))
+            ref = int(np.median(stamps))
+            skew = tuple(0 if f is None else f.capture_ns - ref for f in frames)
+            return FrameSet(seq, ref, self.cameras, tuple(frames), skew)

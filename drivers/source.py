@@ -1,0 +1,83 @@
+"""The camera-source protocol every driver implements, and the frame types it yields.
+
+A source owns one or more cameras (a trocar array) and yields *frame sets*: one
+slot per camera, each either a frame or ``None`` when that view is missing.
+Timestamps are on the monotonic clock, in nanoseconds (``time.monotonic_ns``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+
+class SourceError(RuntimeError):
+    """A camera source failed; the message names the device and what to do."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One image from one camera.
+
+    image: (H, W, 3) uint8 BGR.
+    capture_ns: monotonic capture time of the exposure, ns.
+    sequence: the camera's own frame counter (gaps mean dropped frames).
+    """
+
+    camera: str
+    image: np.ndarray
+    capture_ns: int
+    sequence: int
+
+
+@dataclass(frozen=True)
+class FrameSet:
+    """Frames taken together, one slot per camera of the source (``None`` = missing view).
+
+    capture_ns is the set's reference time (median of the present frames);
+    skew_ns per camera is that frame's offset from it (0 for a missing view).
+    """
+
+    sequence: int
+    capture_ns: int
+    cameras: tuple[str, ...]
+    frames: tuple[Frame | None, ...]
+    skew_ns: tuple[int, ...] = field(default=())
+
+    @property
+    def missing(self) -> tuple[str, ...]:
+        return tuple(c for c, f in zip(self.cameras, self.frames) if f is None)
+
+    def images(self) -> list[np.ndarray | None]:
+        return [None if f is None else f.image for f in self.frames]
+
+
+@dataclass(frozen=True)
+class CameraInfo:
+    """What a source says about one of its cameras."""
+
+    name: str
+    width: int
+    height: int
+    fps: float
+    device: str = ""          # /dev/videoN, a file path, or "fake"
+    serial: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+@runtime_checkable
+class CameraSource(Protocol):
+    """open -> read() ... -> close. read() blocks until the next frame set or timeout.
+
+    read() returns None on timeout (no frames at all) and raises SourceError on a
+    fatal fault; a single camera's fault shows up as a missing view instead.
+    """
+
+    def open(self) -> None: ...
+
+    def read(self, timeout_s: float = 1.0) -> FrameSet | None: ...
+
+    def close(self) -> None: ...
+
+    def describe(self) -> Sequence[CameraInfo]: ...

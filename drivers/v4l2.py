@@ -1,0 +1,318 @@
+"""Live capture from V4L2 cameras through OpenCV's CAP_V4L2 backend.
+
+Every camera is grabbed before any is retrieved (grab only dequeues a buffer;
+retrieve decodes it), so the exposures of one round are as close in time as
+the USB bus allows. Timestamps are the kernel's buffer timestamps, which
+OpenCV's V4L2 backend returns as CAP_PROP_POS_MSEC, moved onto
+CLOCK_MONOTONIC in ns. A camera that stops delivering is closed and reopened
+with exponential back-off while the others go on; its view comes out of the
+synchroniser as missing and is counted.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import cv2
+
+from .source import CameraInfo, Frame, FrameSet, SourceError
+from .sync import HardwareSync, SoftwareSync
+
+log = logging.getLogger(__name__)
+
+FOURCCS = ("MJPG", "YUYV")
+MAX_TIMESTAMP_AGE_NS = 5_000_000_000    # older than this, a buffer time is on some other clock
+
+
+def buffer_time_to_monotonic_ns(pos_msec: float, mono_now_ns: int, real_now_ns: int,
+                                max_age_ns: int = MAX_TIMESTAMP_AGE_NS) -> int | None:
+    """A V4L2 buffer timestamp (ms, as CAP_PROP_POS_MSEC gives it) on CLOCK_MONOTONIC, in ns.
+
+    UVC and most drivers stamp buffers with CLOCK_MONOTONIC (the clock of
+    time.monotonic_ns); some older ones with CLOCK_REALTIME, which is moved
+    over by the current offset between the two clocks. mono_now_ns and
+    real_now_ns are both clocks read just after the buffer was dequeued.
+    Returns None when the time is 0 (no timestamp yet) or plausible on neither
+    clock (in the future, or older than max_age_ns): use the receive time then.
+    """
+    if not pos_msec or pos_msec < 0:
+        return None
+    t_ns = round(pos_msec * 1_000_000)
+    if 0 <= mono_now_ns - t_ns <= max_age_ns:
+        return t_ns
+    if 0 <= real_now_ns - t_ns <= max_age_ns:
+        return t_ns - (real_now_ns - mono_now_ns)
+    return None
+
+
+class Backoff:
+    """Exponential back-off between reopen attempts: initial_s, doubled per failure, capped at max_s."""
+
+    def __init__(self, initial_s: float = 0.5, max_s: float = 30.0, factor: float = 2.0):
+        self.initial_ns = int(initial_s * 1e9)
+        self.max_ns = int(max_s * 1e9)
+        self.factor = factor
+        self.delay_ns = self.initial_ns
+        self.next_ns = 0
+        self.failures = 0
+
+    def failed(self, now_ns: int) -> int:
+        """Record a failure at now_ns; returns the wait before the next attempt, ns."""
+        wait = self.delay_ns
+        self.next_ns = now_ns + wait
+        self.failures += 1
+        self.delay_ns = min(int(self.delay_ns * self.factor), self.max_ns)
+        return wait
+
+    def due(self, now_ns: int) -> bool:
+        return now_ns >= self.next_ns
+
+    def reset(self) -> None:
+        self.delay_ns = self.initial_ns
+        self.next_ns = 0
+        self.failures = 0
+
+
+@dataclass
+class CameraStats:
+    """Per-camera counters, cheap and always on."""
+
+    frames: int = 0
+    dropped: int = 0          # gaps in the estimated frame sequence
+    lost: int = 0             # times the camera stopped delivering
+    reopen_attempts: int = 0
+    reopened: int = 0
+    untimed: int = 0          # frames without a usable buffer timestamp (receive time used)
+    last_error: str = ""
+
+
+class V4L2Camera:
+    """One V4L2 camera: device node (or index), format and exposure as in the config.
+
+    fourcc: "MJPG" or "YUYV". width/height: px. fps: requested rate.
+    exposure_us: manual exposure in microseconds (sent in UVC's 100 us units;
+      None leaves auto exposure). gain: raw driver units (None leaves it).
+    retrieve() gives Frames of shape (height, width, 3) uint8 BGR.
+    """
+
+    def __init__(self, name: str, device: str | int, width: int = 1280, height: int = 720,
+                 fps: float = 30.0, fourcc: str = "MJPG", exposure_us: float | None = None,
+                 gain: float | None = None, serial: str = "", buffers: int = 2,
+                 read_timeout_ms: int = 1000):
+        if fourcc not in FOURCCS:
+            raise SourceError(f"camera {name}: fourcc {fourcc!r} is not one of {', '.join(FOURCCS)}")
+        self.name, self.device, self.serial = name, device, serial
+        self.width, self.height, self.fps, self.fourcc = int(width), int(height), float(fps), fourcc
+        self.exposure_us, self.gain = exposure_us, gain
+        self.buffers, self.read_timeout_ms = buffers, read_timeout_ms
+        self.stats = CameraStats()
+        self._cap: cv2.VideoCapture | None = None
+        self._last_ns: int | None = None
+        self._sequence = -1
+
+    @property
+    def is_open(self) -> bool:
+        return self._cap is not None
+
+    def open(self) -> None:
+        """Open and configure the device; SourceError naming it (and the fix) if that fails."""
+        dev = self.device
+        if isinstance(dev, str):
+            if not os.path.exists(dev):
+                raise SourceError(f"camera {self.name}: {dev} does not exist; is the camera "
+                                  f"plugged in? (`ls -l /dev/easyvis /dev/video*`)")
+            if not os.access(dev, os.R_OK | os.W_OK):
+                raise SourceError(f"camera {self.name}: no permission to open {dev}; add the "
+                                  f"service user to group 'video' or install udev/99-easyvis.rules")
+        cap = cv2.VideoCapture(dev, cv2.CAP_V4L2)
+        if not cap.isOpened():
+            raise SourceError(f"camera {self.name}: OpenCV's V4L2 backend could not open {dev}; "
+                              f"check it with `v4l2-ctl -d {dev} --all`")
+        # Order matters to V4L2: format, then size, then rate.
+        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter.fourcc(*self.fourcc))
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
+        cap.set(cv2.CAP_PROP_FPS, self.fps)
+        cap.set(cv2.CAP_PROP_BUFFERSIZE, self.buffers)      # few buffers = fresh frames
+        cap.set(cv2.CAP_PROP_READ_TIMEOUT_MSEC, self.read_timeout_ms)  # a dead camera must not block 10 s
+        if self.exposure_us is not None:
+            cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)          # V4L2_EXPOSURE_MANUAL
+            if not cap.set(cv2.CAP_PROP_EXPOSURE, self.exposure_us / 100):
+                log.warning("camera %s: exposure not accepted", self.name, extra={"CAMERA": self.name})
+        if self.gain is not None and not cap.set(cv2.CAP_PROP_GAIN, self.gain):
+            log.warning("camera %s: gain not accepted", self.name, extra={"CAMERA": self.name})
+        got_w, got_h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        if (got_w, got_h) != (self.width, self.height):
+            cap.release()
+            raise SourceError(f"camera {self.name}: {dev} gives {got_w}x{got_h}, not the "
+                              f"{self.width}x{self.height} {self.fourcc} asked; list its modes with "
+                              f"`v4l2-ctl -d {dev} --list-formats-ext`")
+        self._cap, self._last_ns, self._sequence = cap, None, -1
+
+    def close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
+    def grab(self) -> bool:
+        """Dequeue the next buffer (no decode). False if the camera delivered nothing."""
+        return self._cap is not None and self._cap.grab()
+
+    def retrieve(self) -> Frame | None:
+        """Decode the grabbed buffer into a Frame with its monotonic capture_ns; None on failure."""
+        if self._cap is None:
+            return None
+        ok, image = self._cap.retrieve()
+        mono, real = time.monotonic_ns(), time.time_ns()
+        if not ok or image is None:
+            return None
+        t_ns = buffer_time_to_monotonic_ns(self._cap.get(cv2.CAP_PROP_POS_MSEC), mono, real)
+        if t_ns is None:
+            t_ns = mono
+            self.stats.untimed += 1
+        # OpenCV does not expose the V4L2 buffer sequence: estimate it from the timestamps.
+        step = 1
+        if self._last_ns is not None:
+            step = max(1, round((t_ns - self._last_ns) * self.fps / 1e9))
+            self.stats.dropped += step - 1
+        self._sequence += step
+        self._last_ns = t_ns
+        self.stats.frames += 1
+        return Frame(self.name, image, t_ns, self._sequence)
+
+    def renumber(self, offset: int) -> None:
+        """Shift the frame sequence by offset (re-alignment to a trigger's pulse count)."""
+        self._sequence += offset
+
+    def info(self) -> CameraInfo:
+        return CameraInfo(self.name, self.width, self.height, self.fps, str(self.device),
+                          self.serial, {"fourcc": self.fourcc, "open": self.is_open})
+
+
+class V4L2Source:
+    """A trocar array of V4L2Cameras behind the CameraSource protocol.
+
+    sync: SoftwareSync / HardwareSync over the camera names; default a
+      SoftwareSync with half the frame period as tolerance (HardwareSync when a
+      trigger is given).
+    trigger: a drivers.usb.HardwareTrigger started after every camera streams.
+    require_all: open() fails unless every camera opens; otherwise the missing
+      ones are retried with back-off (at least one must open).
+    """
+
+    def __init__(self, cameras: Sequence[V4L2Camera], sync: SoftwareSync | HardwareSync | None = None,
+                 trigger=None, require_all: bool = True, backoff_initial_s: float = 0.5,
+                 backoff_max_s: float = 30.0, clock: Callable[[], int] = time.monotonic_ns):
+        if not cameras:
+            raise SourceError("V4L2Source: no cameras configured")
+        self.cameras = list(cameras)
+        names = [c.name for c in cameras]
+        fps = min(c.fps for c in cameras)
+        if sync is None:
+            sync = (HardwareSync(names) if trigger is not None
+                    else SoftwareSync(names, tolerance_ns=int(0.5e9 / fps)))
+        self.sync, self.trigger, self.require_all = sync, trigger, require_all
+        self.clock = clock
+        self._period_ns = int(1e9 / fps)
+        self._backoff = {c.name: Backoff(backoff_initial_s, backoff_max_s) for c in cameras}
+        self._ready: deque[FrameSet] = deque()
+        self._last_set: FrameSet | None = None
+        self._realign: set[str] = set()
+
+    def open(self) -> None:
+        errors = []
+        for cam in self.cameras:
+            try:
+                cam.open()
+            except SourceError as e:
+                errors.append(str(e))
+                self._lost(cam, str(e), count=False)
+        if errors and (self.require_all or len(errors) == len(self.cameras)):
+            self.close()
+            raise SourceError("\n".join(errors))
+        if self.trigger is not None:
+            self.trigger.start()
+
+    def close(self) -> None:
+        if self.trigger is not None and getattr(self.trigger, "running", False):
+            self.trigger.stop()
+        for cam in self.cameras:
+            cam.close()
+
+    def describe(self) -> list[CameraInfo]:
+        return [c.info() for c in self.cameras]
+
+    def stats(self) -> dict[str, CameraStats]:
+        return {c.name: c.stats for c in self.cameras}
+
+    def _lost(self, cam: V4L2Camera, why: str, count: bool = True) -> None:
+        cam.close()
+        cam.stats.last_error = why
+        if count:
+            cam.stats.lost += 1
+            log.warning("camera %s lost: %s", cam.name, why, extra={"CAMERA": cam.name})
+        self._backoff[cam.name].failed(self.clock())
+
+    def _reopen_due(self) -> None:
+        for cam in self.cameras:
+            backoff = self._backoff[cam.name]
+            if cam.is_open or not backoff.due(self.clock()):
+                continue
+            cam.stats.reopen_attempts += 1
+            try:
+                cam.open()
+            except SourceError as e:
+                cam.stats.last_error = str(e)
+                backoff.failed(self.clock())
+                continue
+            backoff.reset()
+            cam.stats.reopened += 1
+            self._realign.add(cam.name)
+            log.info("camera %s reopened", cam.name, extra={"CAMERA": cam.name})
+
+    def _aligned(self, frame: Frame) -> Frame:
+        """In trigger mode, renumber a reopened camera's frames onto the pulse count of the others."""
+        if frame.camera not in self._realign or not isinstance(self.sync, HardwareSync):
+            return frame
+        self._realign.discard(frame.camera)
+        if self._last_set is None:
+            return frame
+        pulses = round((frame.capture_ns - self._last_set.capture_ns) / self._period_ns)
+        offset = self._last_set.sequence + pulses - frame.sequence
+        next(c for c in self.cameras if c.name == frame.camera).renumber(offset)
+        return dataclasses.replace(frame, sequence=frame.sequence + offset)
+
+    def read(self, timeout_s: float = 1.0) -> FrameSet | None:
+        """The next frame set, or None after timeout_s without one."""
+        deadline = self.clock() + int(timeout_s * 1e9)
+        while not self._ready:
+            self._reopen_due()
+            live = [c for c in self.cameras if c.is_open]
+            if not live:
+                wake = min(b.next_ns for b in self._backoff.values())
+                if self.clock() >= deadline:
+                    return None
+                time.sleep(max(0.0, min(wake, deadline) - self.clock()) / 1e9)
+                continue
+            grabbed = []
+            for cam in live:     # every grab before any retrieve: keeps the round tight
+                if cam.grab():
+                    grabbed.append(cam)
+                else:
+                    self._lost(cam, "no frame within the read timeout")
+            for cam in grabbed:
+                frame = cam.retrieve()
+                if frame is None:
+                    self._lost(cam, "frame could not be decoded")
+                    continue
+                self._ready.extend(self.sync.push(self._aligned(frame)))
+            self._ready.extend(self.sync.poll(self.clock()))
+            if not self._ready and self.clock() >= deadline:
+                return None
+        self._last_set = self._ready.popleft()
+        return self._last_set

@@ -1,0 +1,166 @@
+"""drivers.sync: tolerance grouping, skew, missing views delivered (not held), hardware mode."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.source import Frame
+from drivers.sync import HardwareSync, SkewMeter, SoftwareSync, make_frameset
+
+MS = 1_000_000
+PERIOD = 33_333_333          # 30 fps
+IMG = np.zeros((2, 2, 3), np.uint8)
+CALISCOPE = (Path(__file__).parents[2] / "shared" / "data" / "caliscope" / "post_optimization"
+             / "calibration" / "extrinsic")
+
+
+def frame(cam: str, t_ns: int, seq: int = 0) -> Frame:
+    return Frame(cam, IMG, t_ns, seq)
+
+
+def interleave(offsets_ns: dict[str, int], n: int, jitter_ns: int = 0, seed: int = 0,
+               drop: dict[str, range] | None = None) -> list[Frame]:
+    """n frames per camera at 30 fps, camera c offset by offsets_ns[c], in arrival (capture) order."""
+    rng = np.random.default_rng(seed)
+    frames = []
+    for cam, off in offsets_ns.items():
+        for k in range(n):
+            if drop and k in drop.get(cam, ()):
+                continue
+            j = int(rng.integers(-jitter_ns, jitter_ns + 1)) if jitter_ns else 0
+            frames.append(frame(cam, 1_000 * MS + k * PERIOD + off + j, k))
+    return sorted(frames, key=lambda f: f.capture_ns)
+
+
+def test_make_frameset_reference_is_median_and_skew_relative():
+    fs = make_frameset(7, ("a", "b", "c", "d"),
+                       [frame("a", 100), frame("b", 130), None, frame("c", 90)])
+    assert fs.capture_ns == 100 and fs.skew_ns == (0, 30, 0, -10) and fs.missing == ("c",)
+    empty = make_frameset(0, ("a",), [None])
+    assert empty.capture_ns == 0 and empty.missing == ("a",)
+
+
+def test_groups_within_tolerance_and_measures_skew():
+    offsets = {"cam0": 0, "cam1": 2 * MS, "cam2": -3 * MS}
+    sync = SoftwareSync(list(offsets), tolerance_ns=PERIOD // 2)
+    sets = sync.push_many(interleave(offsets, 50, jitter_ns=MS // 2)) + sync.flush()
+    assert len(sets) == 50 and all(not fs.missing for fs in sets)
+    assert [fs.sequence for fs in sets] == list(range(50))
+    assert all(all(f.sequence == k for f in fs.frames) for k, fs in enumerate(sets))
+    med = sync.skew.median_ns()
+    # Median camera is cam0: the others sit at their offsets from it, within the jitter.
+    for cam, off in offsets.items():
+        assert abs(med[cam] - off) <= MS, (cam, med[cam])
+    assert 2 * MS <= sync.skew.worst_ns() <= 4 * MS
+    assert sync.stats.sets == 50 and sync.stats.incomplete == 0
+
+
+def test_frames_further_apart_than_tolerance_are_not_grouped():
+    offsets = {"cam0": 0, "cam1": 12 * MS}
+    sync = SoftwareSync(list(offsets), tolerance_ns=10 * MS)
+    sets = sync.push_many(interleave(offsets, 4)) + sync.flush()
+    # Every capture becomes its own set: cam0 alone, then cam1 alone, and so on.
+    assert [fs.missing for fs in sets] == [("cam1",), ("cam0",)] * 4
+    assert sync.stats.missing == {"cam0": 4, "cam1": 4}
+    wide = SoftwareSync(list(offsets), tolerance_ns=13 * MS)
+    assert [fs.missing for fs in wide.push_many(interleave(offsets, 4)) + wide.flush()] == [()] * 4
+    assert wide.skew.median_ns() == {"cam0": -6 * MS, "cam1": 6 * MS}
+    assert wide.skew.report() == "skew_ms cam0=-6.00 cam1=+6.00"
+
+
+def test_missing_view_delivered_as_none_without_waiting_for_it():
+    offsets = {"cam0": 0, "cam1": MS, "cam2": -MS}
+    # cam2 unplugged after its frame 9: nothing more from it, ever.
+    frames = interleave(offsets, 30, drop={"cam2": range(10, 30)})
+    sync = SoftwareSync(list(offsets), tolerance_ns=PERIOD // 2, max_wait_ns=2 * PERIOD)
+    sets = sync.push_many(frames)          # no flush: only what the stream itself releases
+    # Sets up to 27 are out: the stream (at frame 29) is more than 2 periods past them.
+    assert len(sets) == 28
+    assert all(not fs.missing for fs in sets[:10])
+    assert all(fs.missing == ("cam2",) and fs.frames[2] is None for fs in sets[10:])
+    assert sets[10].skew_ns[2] == 0
+    assert sync.stats.missing["cam2"] == 18 and sync.stats.incomplete == 18
+    assert len(sync.flush()) == 2
+    # The skew of the absent camera keeps its last value, the others carry on.
+    assert set(sync.skew.median_ns()) == {"cam0", "cam1", "cam2"}
+
+
+def test_poll_releases_a_partial_set_when_every_camera_stalls():
+    sync = SoftwareSync(["a", "b"], tolerance_ns=5 * MS, max_wait_ns=50 * MS)
+    t = 10_000 * MS
+    assert sync.push(frame("a", t)) == []
+    assert sync.poll(t + 49 * MS) == []
+    out = sync.poll(t + 50 * MS)
+    assert len(out) == 1 and out[0].missing == ("b",) and out[0].capture_ns == t
+
+
+def test_late_frame_is_dropped_and_counted():
+    sync = SoftwareSync(["a", "b"], tolerance_ns=5 * MS, max_wait_ns=20 * MS)
+    sync.push(frame("a", 0 * MS))
+    out = sync.push(frame("a", 30 * MS))           # "b" gave up on for the set at 0
+    assert [fs.missing for fs in out] == [("b",)]
+    assert sync.push(frame("b", 1 * MS)) == []     # arrives after its set went out
+    assert sync.stats.late == {"a": 0, "b": 1}
+    rest = sync.push(frame("b", 31 * MS))
+    assert [fs.missing for fs in rest] == [()]
+
+
+def test_unknown_camera_and_bad_arguments():
+    sync = SoftwareSync(["a", "b"], tolerance_ns=MS)
+    with pytest.raises(ValueError, match=r"^frame from unknown camera 'c'; this synchroniser has \['a', 'b'\]$"):
+        sync.push(frame("c", 0))
+    with pytest.raises(ValueError, match=r"^tolerance_ns must be > 0, got 0$"):
+        SoftwareSync(["a"], tolerance_ns=0)
+    with pytest.raises(ValueError, match=r"^camera names must be unique, got \['a', 'a'\]$"):
+        SoftwareSync(["a", "a"], tolerance_ns=MS)
+
+
+def test_hardware_sync_groups_by_trigger_sequence():
+    sync = HardwareSync(["a", "b", "c"], max_lag=2)
+    out = []
+    # Arrival order differs per camera; skew comes from capture times, grouping from sequence.
+    for cam, seq, t in [("a", 0, 100), ("c", 0, 140), ("b", 0, 90), ("a", 1, 200), ("b", 1, 210),
+                        ("a", 2, 300), ("c", 1, 235), ("b", 2, 290), ("a", 3, 400), ("b", 3, 390),
+                        ("a", 4, 500), ("b", 4, 505)]:
+        out += sync.push(frame(cam, t * MS, seq))
+    assert [(fs.sequence, fs.missing) for fs in out] == [(0, ()), (1, ()), (2, ("c",))]
+    assert out[0].skew_ns == (0, -10 * MS, 40 * MS)
+    assert [fs.sequence for fs in sync.flush()] == [3, 4]
+    assert sync.push(frame("c", 900, 2)) == [] and sync.stats.late["c"] == 1
+
+
+def test_hardware_sync_poll_by_wall_clock():
+    sync = HardwareSync(["a", "b"], max_lag=100, max_wait_ns=30 * MS)
+    sync.push(frame("a", 1_000 * MS, 5))
+    assert sync.poll(1_029 * MS) == []
+    assert [(fs.sequence, fs.missing) for fs in sync.poll(1_030 * MS)] == [(5, ("b",))]
+
+
+def test_skew_meter_window_is_a_running_median():
+    meter = SkewMeter(["a", "b"], window=3)
+    for skew in (10, 1000, 20, 30, 40):
+        meter.update(make_frameset(0, ("a", "b"), [frame("a", skew), frame("b", -skew)]))
+    # Last three skews of a: 20, 30, 40 around a median reference of 0.
+    assert meter.median_ns() == {"a": 30, "b": -30}
+
+
+def test_caliscope_timestamps_regroup_into_their_sync_index():
+    """The real recording: software sync over its timestamps rebuilds its own frame sets."""
+    if not CALISCOPE.is_dir():
+        pytest.skip(f"{CALISCOPE} not present")
+    from drivers.replay import load_recording
+    rec = load_recording(CALISCOPE)
+    frames = sorted((Frame(r.camera, IMG, r.capture_ns, r.sync_index)
+                     for _, rows in rec.sets for r in rows.values()), key=lambda f: f.capture_ns)
+    # Within a sync_index the views spread up to 19.9 ms; sets are 147 ms or more apart.
+    sync = SoftwareSync(rec.cameras, tolerance_ns=50 * MS)
+    sets = sync.push_many(frames) + sync.flush()
+    assert [{f.sequence for f in fs.frames} for fs in sets] == [{i} for i, _ in rec.sets]
+    assert sync.stats.incomplete == 0
+    # A 10 ms tolerance is tighter than this rig's sync: some views fall out of their set.
+    tight = SoftwareSync(rec.cameras, tolerance_ns=10 * MS)
+    tight.push_many(frames)
+    tight.flush()
+    assert tight.stats.incomplete > 0 and tight.stats.missing["cam_3"] > 0
