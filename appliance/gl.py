@@ -23,10 +23,11 @@ _lock = threading.Lock()
 _shared: moderngl.Context | None = None
 
 
-def create_context() -> moderngl.Context:
-    """A new standalone EGL context (OpenGL 3.3 core)."""
+def create_context(**libs: str) -> moderngl.Context:
+    """A new standalone EGL context (OpenGL 3.3 core). ``libs`` (libgl=, libegl=)
+    name the libraries to load, for tests of the error messages."""
     try:
-        return moderngl.create_standalone_context(backend="egl", require=330)
+        return moderngl.create_standalone_context(backend="egl", require=330, **libs)
     except Exception as exc:  # moderngl raises plain Exception subclasses here
         text = str(exc)
         for fragment, package in _MISSING:

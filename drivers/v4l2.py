@@ -42,7 +42,9 @@ def buffer_time_to_monotonic_ns(pos_msec: float, mono_now_ns: int, real_now_ns: 
     """
     if not pos_msec or pos_msec < 0:
         return None
-    t_ns = round(pos_msec * 1_000_000)
+    # The kernel's timeval has microseconds; rounding there undoes the double's error
+    # (a wall-clock time in ms is ~1.7e12, whose last bits are below 1 us).
+    t_ns = round(pos_msec * 1000) * 1000
     if 0 <= mono_now_ns - t_ns <= max_age_ns:
         return t_ns
     if 0 <= real_now_ns - t_ns <= max_age_ns:

@@ -65,6 +65,17 @@ def jaw() -> trimesh.Trimesh:
     return m
 
 
+TIP_RADIUS_MM = 0.8
+
+
+@lru_cache(maxsize=None)
+def jaw_tip() -> trimesh.Trimesh:
+    """The rounded end of a jaw: a small ball centred on the jaw-tip keypoint."""
+    m = trimesh.creation.icosphere(subdivisions=2, radius=TIP_RADIUS_MM)
+    m.apply_translation((0, 0, -JAW_LENGTH_MM))
+    return m
+
+
 @lru_cache(maxsize=None)
 def bean() -> trimesh.Trimesh:
     m = trimesh.creation.icosphere(subdivisions=2, radius=1.0)

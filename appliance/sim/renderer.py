@@ -6,7 +6,7 @@ returns the BGR image and an id buffer from which the object and marker masks
 and keypoint visibility follow.
 
 Id buffer values: 0 nothing, 1 box, 2 cup, 10 + 10 t + part for grasper t
-(part 0 shaft, 1 wrist, 2 jaws, 3 marker band), 100 + b for bean b.
+(part 0 shaft, 1 wrist, 2 jaws, 3 marker band, 4 jaw tips), 100 + b for bean b.
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from .scene import Look, Scene
 from .textures import N_FLOORS, texture
 
 ID_BOX, ID_CUP, ID_TOOL0, ID_BEAN0 = 1, 2, 10, 100
-PART_SHAFT, PART_WRIST, PART_JAW, PART_MARKER = 0, 1, 2, 3
+PART_SHAFT, PART_WRIST, PART_JAW, PART_MARKER, PART_TIP = 0, 1, 2, 3, 4
 
 _VS = """
 #version 330
@@ -106,7 +106,7 @@ class Renderer:
         self._depth = self.ctx.depth_renderbuffer((width, height))
         self.fbo = self.ctx.framebuffer([self._color, self._ids], self._depth)
         self._vaos: dict[str, moderngl.VertexArray] = {}
-        for name in ("shaft", "marker_band", "wrist", "jaw", "bean", "cup", "floor", "walls"):
+        for name in ("shaft", "marker_band", "wrist", "jaw", "jaw_tip", "bean", "cup", "floor", "walls"):
             self._vaos[name] = self._upload(getattr(meshes, name)())
         self.background = None
         if background is not None:
@@ -192,6 +192,7 @@ class Renderer:
             self._draw("wrist", T, vp, look.jaw_color, base + PART_WRIST, shininess=60)
             for J in meshes.jaw_transforms(g.opening_deg):
                 self._draw("jaw", T @ J, vp, look.jaw_color, base + PART_JAW, shininess=60)
+                self._draw("jaw_tip", T @ J, vp, look.jaw_color, base + PART_TIP, shininess=60)
             if scene.marker:
                 self._draw("marker_band", T, vp, look.marker_color, base + PART_MARKER, shininess=10)
         rgb = np.frombuffer(self.fbo.read(components=3, attachment=0), np.uint8)

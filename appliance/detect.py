@@ -1,0 +1,390 @@
+"""The pose detector: one ONNX Runtime call finds graspers and beans in all V views.
+
+Input: V BGR uint8 frames (OpenCV order, any size; 640x480 in the box trainer),
+``None`` for a view that has no frame. Output: per view a list of ``Detection``
+in that view's image pixels. The model is an Ultralytics YOLOv8-Pose export,
+output ``[B, 4 + nc + 3K, A]``: cx, cy, w, h in input pixels, nc class scores
+already sigmoid-ed (no objectness), then per keypoint x, y in input pixels and
+an already sigmoid-ed confidence.
+
+Every present view is letterboxed (Ultralytics' LetterBox: linear resize,
+centred, grey 114 padding, BGR -> RGB, /255) into one preallocated
+``(V, 3, H, W)`` float32 batch at a rectangular input (256x320 for 4:3 frames,
+not a padded square). The two jaw tips are symmetric: the detector keeps the
+model's slot order and does not try to order them; the reconstruction does.
+
+Bad input never raises out of ``detect``: a frame that is not ``(H, W, 3)``
+uint8 yields an empty list for that view, a warning in the log (once per view
+and reason) and a count in ``Detector.rejected``. Only the constructor raises,
+with a ModelError naming the file and what is wrong.
+"""
+from __future__ import annotations
+
+import ast
+import logging
+import os
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+
+from .errors import ModelError
+
+log = logging.getLogger(__name__)
+
+PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
+KEYPOINTS = ("jaw_a", "jaw_b", "wrist", "shaft")
+CLASSES = ("grasper", "bean")
+PAD_VALUE = 114
+
+
+@dataclass(frozen=True, eq=False)
+class Detection:
+    """One object in one view, in that view's image pixels.
+
+    box: (4,) x0 y0 x1 y1; keypoints: (K, 2) x y; kpt_conf: (K,) in [0, 1].
+    Arrays are read-only.
+    """
+
+    cls: int
+    score: float
+    box: np.ndarray
+    keypoints: np.ndarray
+    kpt_conf: np.ndarray
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What the model's metadata and graph say about it."""
+
+    path: Path
+    names: dict[int, str]
+    kpt_shape: tuple[int, int]
+    imgsz: tuple[int, int]          # (H, W) the model was exported at
+    stride: int
+    batch: int | None               # None: dynamic batch
+    dynamic: bool                   # input H, W may vary
+    input_name: str
+
+    @property
+    def nc(self) -> int:
+        return len(self.names)
+
+
+def _literal(meta: dict[str, str], key: str, path: Path):
+    try:
+        return ast.literal_eval(meta[key])
+    except KeyError:
+        return None
+    except (ValueError, SyntaxError):
+        raise ModelError(f"{path}: metadata {key!r} = {meta[key]!r} is not readable") from None
+
+
+def read_model_info(session, path: Path) -> ModelInfo:
+    """Read and check the Ultralytics metadata of an ONNX Runtime session."""
+    meta = session.get_modelmeta().custom_metadata_map
+    task = meta.get("task")
+    kpt_shape = _literal(meta, "kpt_shape", path)
+    if task != "pose" or kpt_shape is None:
+        raise ModelError(f"{path}: not a pose model (metadata task={task!r}, kpt_shape={kpt_shape!r}); "
+                         f"export a YOLOv8-Pose model with Ultralytics (appliance train --export)")
+    names = _literal(meta, "names", path)
+    if isinstance(names, (list, tuple)):
+        names = dict(enumerate(names))
+    if not isinstance(names, dict) or not names:
+        raise ModelError(f"{path}: metadata has no class names ('names')")
+    names = {int(k): str(v) for k, v in names.items()}
+    stride = int(_literal(meta, "stride", path) or 32)
+    imgsz = _literal(meta, "imgsz", path) or [640, 640]
+    imgsz = (int(imgsz), int(imgsz)) if isinstance(imgsz, int) else (int(imgsz[0]), int(imgsz[-1]))
+    inputs, outputs = session.get_inputs(), session.get_outputs()
+    if len(inputs) != 1 or len(outputs) < 1:
+        raise ModelError(f"{path}: expected one input and a [B, 4+nc+3K, A] output, "
+                         f"got {len(inputs)} input(s), {len(outputs)} output(s)")
+    ishape = inputs[0].shape
+    if len(ishape) != 4 or ishape[1] not in (3, "3"):
+        raise ModelError(f"{path}: input {inputs[0].name} has shape {ishape}, expected [B, 3, H, W]")
+    k, d = (int(x) for x in kpt_shape)
+    oshape = outputs[0].shape
+    want = 4 + len(names) + k * d
+    if len(oshape) != 3 or (isinstance(oshape[1], int) and oshape[1] != want):
+        raise ModelError(f"{path}: output {outputs[0].name} has shape {oshape}, expected "
+                         f"[B, {want}, A] for {len(names)} classes and kpt_shape [{k}, {d}]")
+    batch = ishape[0] if isinstance(ishape[0], int) else None
+    dynamic = not (isinstance(ishape[2], int) and isinstance(ishape[3], int))
+    if not dynamic:
+        imgsz = (ishape[2], ishape[3])
+    return ModelInfo(path=path, names=names, kpt_shape=(k, d), imgsz=imgsz, stride=stride,
+                     batch=batch, dynamic=dynamic, input_name=inputs[0].name)
+
+
+def rect_input(frame_hw: tuple[int, int], imgsz: tuple[int, int], stride: int) -> tuple[int, int]:
+    """The smallest stride-aligned (H, W) input that holds a frame scaled to fit ``imgsz``.
+
+    As Ultralytics' rectangular letterbox: 640x480 at imgsz 320 -> (256, 320).
+    """
+    h, w = frame_hw
+    r = min(imgsz[0] / h, imgsz[1] / w)
+    nh, nw = max(round(h * r), 1), max(round(w * r), 1)
+    return (int(np.ceil(nh / stride) * stride), int(np.ceil(nw / stride) * stride))
+
+
+@dataclass(frozen=True)
+class Letterbox:
+    """How a frame of ``frame_hw`` sits in the input: scaled to (nh, nw) at (top, left)."""
+
+    frame_hw: tuple[int, int]
+    nh: int
+    nw: int
+    top: int
+    left: int
+
+    @classmethod
+    def fit(cls, frame_hw: tuple[int, int], input_hw: tuple[int, int]) -> Letterbox:
+        h, w = frame_hw
+        r = min(input_hw[0] / h, input_hw[1] / w)
+        nh, nw = max(round(h * r), 1), max(round(w * r), 1)
+        # Ultralytics' rounding, so our pixels are its pixels.
+        top = round((input_hw[0] - nh) / 2 - 0.1)
+        left = round((input_hw[1] - nw) / 2 - 0.1)
+        return cls(frame_hw, nh, nw, top, left)
+
+    @property
+    def gain_xy(self) -> tuple[float, float]:
+        return self.nw / self.frame_hw[1], self.nh / self.frame_hw[0]
+
+
+def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float, max_det: int) -> np.ndarray:
+    """Greedy NMS (torchvision semantics: drop IoU > threshold). boxes (N, 4) xyxy -> kept indices."""
+    order = np.argsort(-scores, kind="stable")
+    x0, y0, x1, y1 = boxes.T
+    area = (x1 - x0) * (y1 - y0)
+    keep = []
+    while order.size and len(keep) < max_det:
+        i = order[0]
+        keep.append(i)
+        rest = order[1:]
+        iw = np.minimum(x1[i], x1[rest]) - np.maximum(x0[i], x0[rest])
+        ih = np.minimum(y1[i], y1[rest]) - np.maximum(y0[i], y0[rest])
+        inter = np.clip(iw, 0, None) * np.clip(ih, 0, None)
+        iou = inter / (area[i] + area[rest] - inter + 1e-9)
+        order = rest[iou <= iou_threshold]
+    return np.asarray(keep, dtype=np.int64)
+
+
+def _make_session(path: Path, providers: Sequence[str], threads: int, input_hw, max_views: int):
+    import onnxruntime as ort
+
+    if not path.is_file():
+        raise ModelError(f"{path}: model file not found; set detector.model in the config or export "
+                         f"one with `appliance train --export {path}`")
+    available = ort.get_available_providers()
+    unknown = [p for p in providers if p not in PROVIDERS]
+    if unknown:
+        raise ModelError(f"{path}: unknown execution provider(s) {unknown}; choose from {list(PROVIDERS)}")
+    chosen = [p for p in providers if p in available]
+    if not chosen:
+        log.warning("none of the execution providers %s is available (have %s): using CPU",
+                    list(providers), available)
+        chosen = ["CPUExecutionProvider"]
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.log_severity_level = 3
+    plist = []
+    for p in chosen:
+        if p == "TensorrtExecutionProvider":
+            h, w = input_hw
+            cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "easyvis" / "trt"
+            plist.append((p, {"trt_fp16_enable": True, "trt_engine_cache_enable": True,
+                              "trt_engine_cache_path": str(cache),
+                              "trt_profile_min_shapes": f"images:1x3x{h}x{w}",
+                              "trt_profile_opt_shapes": f"images:{max_views}x3x{h}x{w}",
+                              "trt_profile_max_shapes": f"images:{max_views}x3x{h}x{w}"}))
+        else:
+            plist.append(p)
+    try:
+        return ort.InferenceSession(str(path), sess_options=opts, providers=plist)
+    except Exception as exc:  # onnxruntime raises its own Fail/InvalidProtobuf/InvalidGraph types
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ModelError(f"{path}: not a readable ONNX model ({first[:300]})") from None
+
+
+class Detector:
+    """YOLOv8-Pose on ONNX Runtime for V views per call.
+
+    ``detect(images)`` takes V frames ((H, W, 3) BGR uint8, or None) and returns
+    V lists of Detection. ``.provider`` names the execution provider that runs,
+    ``.input_hw`` the network input, ``.rejected`` counts refused frames by reason.
+    """
+
+    def __init__(self, model: str | Path = "models/easyvis-pose.onnx",
+                 providers: Sequence[str] = ("CPUExecutionProvider",),
+                 conf_threshold: float = 0.35, iou_threshold: float = 0.6, threads: int = 2,
+                 *, frame_hw: tuple[int, int] = (480, 640), input_hw: tuple[int, int] | None = None,
+                 max_det: int = 100, max_views: int = 8, kpt_shape: tuple[int, int] = (4, 3),
+                 names: Sequence[str] | None = CLASSES) -> None:
+        self.path = Path(model)
+        self.conf_threshold = float(conf_threshold)
+        self.iou_threshold = float(iou_threshold)
+        self.max_det = int(max_det)
+        # The input size is needed before the session for TensorRT's profile; peek at the metadata first.
+        self.session = _make_session(self.path, list(providers), int(threads),
+                                     input_hw or (256, 320), max_views)
+        self.info = info = read_model_info(self.session, self.path)
+        if info.kpt_shape != tuple(kpt_shape):
+            raise ModelError(f"{self.path}: model has kpt_shape {list(info.kpt_shape)}, the appliance needs "
+                             f"{list(kpt_shape)} ({', '.join(KEYPOINTS)} with x, y, confidence)")
+        if names is not None and tuple(info.names[i] for i in sorted(info.names)) != tuple(names):
+            raise ModelError(f"{self.path}: model classes {info.names} differ from the appliance's "
+                             f"{dict(enumerate(names))}")
+        if input_hw is None:
+            input_hw = rect_input(frame_hw, info.imgsz, info.stride) if info.dynamic else info.imgsz
+        elif not info.dynamic and tuple(input_hw) != info.imgsz:
+            raise ModelError(f"{self.path}: model has a fixed input {info.imgsz}, not {tuple(input_hw)}")
+        self.input_hw = tuple(int(x) for x in input_hw)
+        self.provider = self.session.get_providers()[0]
+        self.names = info.names
+        self.nk = info.kpt_shape[0]
+        self.rejected: Counter[str] = Counter()
+        self._warned: set[tuple[int, str]] = set()
+        self._batch = np.empty((0, 3, *self.input_hw), np.float32)
+        self._boxes: dict[tuple[int, int], Letterbox] = {}
+        self._resized: dict[tuple[int, int], np.ndarray] = {}
+        self._output = self.session.get_outputs()[0].name
+
+    @classmethod
+    def from_config(cls, cfg, resolve: Callable[[str], Path] = Path, **kwargs) -> Detector:
+        """From an ``appliance.config.Detector`` section; ``resolve`` maps the model path (cfg.resolve)."""
+        return cls(resolve(cfg.model), providers=list(cfg.providers), conf_threshold=cfg.conf_threshold,
+                   iou_threshold=cfg.iou_threshold, threads=cfg.threads, **kwargs)
+
+    def __repr__(self) -> str:
+        return (f"Detector({self.path.name}, {self.provider}, input {self.input_hw[0]}x{self.input_hw[1]}, "
+                f"{self.info.nc} classes, {self.nk} keypoints)")
+
+    # -- input -------------------------------------------------------------------------------
+    def _check(self, view: int, image) -> str | None:
+        """Why a frame cannot be used, or None."""
+        if not isinstance(image, np.ndarray):
+            return f"not an array ({type(image).__name__})"
+        if image.dtype != np.uint8:
+            return f"dtype {image.dtype}, expected uint8"
+        if image.ndim != 3 or image.shape[2] != 3 or image.shape[0] < 1 or image.shape[1] < 1:
+            return f"shape {image.shape}, expected (H, W, 3) BGR"
+        return None
+
+    def _reject(self, view: int, reason: str) -> None:
+        self.rejected[reason] += 1
+        if (view, reason) not in self._warned:
+            self._warned.add((view, reason))
+            log.warning("view %d: frame refused: %s (no detections for it)", view, reason)
+
+    def _ensure_batch(self, n: int) -> np.ndarray:
+        if self._batch.shape[0] < n:
+            self._batch = np.full((n, 3, *self.input_hw), PAD_VALUE / 255.0, np.float32)
+            self._boxes.clear()  # padding of every slot is fresh
+            self._slot_shape: list[tuple[int, int] | None] = [None] * n
+        return self._batch
+
+    def _fill(self, slot: int, image: np.ndarray) -> Letterbox:
+        hw = image.shape[:2]
+        lb = self._boxes.get(hw)
+        if lb is None:
+            lb = self._boxes[hw] = Letterbox.fit(hw, self.input_hw)
+            self._resized[hw] = np.empty((lb.nh, lb.nw, 3), np.uint8)
+        dst = self._batch[slot]
+        if self._slot_shape[slot] != hw:  # a different placement: repaint the padding once
+            dst.fill(PAD_VALUE / 255.0)
+            self._slot_shape[slot] = hw
+        if (lb.nh, lb.nw) == hw:
+            resized = image
+        else:
+            resized = cv2.resize(image, (lb.nw, lb.nh), dst=self._resized[hw], interpolation=cv2.INTER_LINEAR)
+        # BGR HWC uint8 -> RGB CHW float in [0, 1], written straight into the batch.
+        np.multiply(resized[:, :, ::-1].transpose(2, 0, 1), np.float32(1 / 255.0),
+                    out=dst[:, lb.top:lb.top + lb.nh, lb.left:lb.left + lb.nw], casting="unsafe")
+        return lb
+
+    # -- inference ---------------------------------------------------------------------------
+    def detect(self, images: Sequence[np.ndarray | None]) -> list[list[Detection]]:
+        """Detections for V views in one inference call. images: V frames or None -> V lists."""
+        out: list[list[Detection]] = [[] for _ in images]
+        present: list[int] = []
+        for v, im in enumerate(images):
+            if im is None:
+                continue
+            why = self._check(v, im)
+            if why:
+                self._reject(v, why)
+            else:
+                present.append(v)
+        if not present:
+            return out
+        self._ensure_batch(len(present))
+        boxes = [self._fill(slot, images[v]) for slot, v in enumerate(present)]
+        raw = self._infer(self._batch[:len(present)])
+        for slot, v in enumerate(present):
+            out[v] = self._decode(raw[slot], boxes[slot])
+        return out
+
+    def _infer(self, batch: np.ndarray) -> np.ndarray:
+        b = self.info.batch
+        if b is None or b == batch.shape[0]:
+            return self.session.run([self._output], {self.info.input_name: batch})[0]
+        # A fixed-batch export: run it in chunks of its batch size.
+        parts = []
+        for i in range(0, batch.shape[0], b):
+            chunk = batch[i:i + b]
+            if chunk.shape[0] < b:
+                chunk = np.concatenate([chunk, np.repeat(chunk[-1:], b - chunk.shape[0], 0)])
+            parts.append(self.session.run([self._output], {self.info.input_name: chunk})[0])
+        return np.concatenate(parts)[:batch.shape[0]]
+
+    def decode(self, pred: np.ndarray, frame_hw: tuple[int, int]) -> list[Detection]:
+        """Detections from one view's raw output ``(4 + nc + 3K, A)`` for a frame of ``frame_hw``."""
+        return self._decode(pred, Letterbox.fit(tuple(frame_hw), self.input_hw))
+
+    def _decode(self, pred: np.ndarray, lb: Letterbox) -> list[Detection]:
+        nc, nk = self.info.nc, self.nk
+        scores = pred[4:4 + nc]                                   # (nc, A)
+        cls = scores.argmax(0)
+        conf = np.take_along_axis(scores, cls[None], 0)[0]
+        idx = np.flatnonzero(conf > self.conf_threshold)
+        if idx.size == 0:
+            return []
+        cand = pred[:, idx].T.astype(np.float64)                  # (N, C)
+        cls, conf = cls[idx], conf[idx]
+        if idx.size > 30000:                                      # Ultralytics' max_nms
+            top = np.argsort(-conf, kind="stable")[:30000]
+            cand, cls, conf = cand[top], cls[top], conf[top]
+        cx, cy, w, h = cand[:, 0], cand[:, 1], cand[:, 2], cand[:, 3]
+        xyxy = np.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], 1)
+        # Per-class NMS in one pass: offset each class far apart (the Ultralytics trick).
+        offset = (cls * 7680.0)[:, None]
+        keep = nms(xyxy + offset, conf, self.iou_threshold, self.max_det)
+        gx, gy = lb.gain_xy
+        fh, fw = lb.frame_hw
+        box = xyxy[keep]
+        box[:, [0, 2]] = ((box[:, [0, 2]] - lb.left) / gx).clip(0, fw)
+        box[:, [1, 3]] = ((box[:, [1, 3]] - lb.top) / gy).clip(0, fh)
+        kp = cand[keep, 4 + nc:].reshape(-1, nk, 3)
+        kxy = np.empty((len(keep), nk, 2))
+        kxy[..., 0] = ((kp[..., 0] - lb.left) / gx).clip(0, fw)
+        kxy[..., 1] = ((kp[..., 1] - lb.top) / gy).clip(0, fh)
+        dets = []
+        for j, i in enumerate(keep):
+            b, k, c = box[j], kxy[j], kp[j, :, 2].copy()
+            for a in (b, k, c):
+                a.setflags(write=False)
+            dets.append(Detection(int(cls[i]), float(conf[i]), b, k, c))
+        return dets
+
+    def warmup(self, views: int = 5, frame_hw: tuple[int, int] = (480, 640)) -> None:
+        """Run a grey frame set once, so the first real frame set is not the slow one."""
+        self.detect([np.full((*frame_hw, 3), PAD_VALUE, np.uint8)] * views)

@@ -1,0 +1,356 @@
+"""Detector evaluation on the validation variants S1-S4 (the paper's Table II).
+
+Object detection is scored by box IoU, pose by OKS with the paper's formula
+
+    OKS = sum_i exp(-d_i^2 / (2 s^2 k_i^2)) 1(v_i > 0) / sum_i 1(v_i > 0),  s^2 = box W x H,
+
+k_i per keypoint (config ``detector.oks_sigmas``; a (K,) list for every class or
+an (nc, K) one per class). Matching and AP follow COCOeval exactly (greedy by
+score, 101 recall points, IoU/OKS thresholds 0.50:0.05:0.95, a ground truth
+without visible keypoints is ignored for pose), so our pose mAP equals
+pycocotools' with ``area = W*H`` and ``kpt_oks_sigmas = k / 2`` (a test checks).
+Precision and recall are at the appliance's operating threshold
+(``detector.conf_threshold``) and IoU/OKS 0.5.
+
+The jaw tips are unordered: with ``symmetric_jaws`` OKS takes the better of the
+two jaw assignments, and the jaw pixel error always does.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from .errors import ApplianceError
+
+VARIANTS = ("S1", "S2", "S3", "S4")
+THRESHOLDS = np.linspace(0.5, 0.95, 10)
+RECALL_POINTS = np.linspace(0.0, 1.0, 101)
+JAWS = (0, 1)
+WRIST = 2
+
+
+@dataclass(frozen=True)
+class Objects:
+    """The objects of one image. cls (N,), box (N, 4) x0 y0 x1 y1 px, kpts (N, K, 3) x y v (v: score for predictions)."""
+
+    cls: np.ndarray
+    box: np.ndarray
+    kpts: np.ndarray
+    score: np.ndarray | None = None
+
+    @classmethod
+    def empty(cls, k: int = 4) -> Objects:
+        return cls(np.zeros(0, int), np.zeros((0, 4)), np.zeros((0, k, 3)), np.zeros(0))
+
+    def take(self, idx) -> Objects:
+        return Objects(self.cls[idx], self.box[idx], self.kpts[idx],
+                       None if self.score is None else self.score[idx])
+
+
+def read_labels(path: Path, image_hw: tuple[int, int], k: int = 4) -> Objects:
+    """Ultralytics pose labels (cls cx cy w h then K x (x y v), normalised) in pixels."""
+    h, w = image_hw
+    try:
+        rows = [ln.split() for ln in path.read_text().splitlines() if ln.strip()]
+    except FileNotFoundError:
+        rows = []
+    if not rows:
+        return Objects.empty(k)
+    a = np.asarray(rows, float)
+    if a.shape[1] != 5 + 3 * k:
+        raise ApplianceError(f"{path}: {a.shape[1]} columns, expected {5 + 3 * k} (cls box and {k} keypoints)")
+    cx, cy, bw, bh = a[:, 1] * w, a[:, 2] * h, a[:, 3] * w, a[:, 4] * h
+    box = np.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], 1)
+    kp = a[:, 5:].reshape(-1, k, 3).copy()
+    kp[..., 0] *= w
+    kp[..., 1] *= h
+    return Objects(a[:, 0].astype(int), box, kp)
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of boxes a (N, 4) and b (M, 4), x0 y0 x1 y1 -> (N, M)."""
+    iw = np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0])
+    ih = np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1])
+    inter = iw.clip(0) * ih.clip(0)
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    union = area_a[:, None] + area_b[None, :] - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
+
+
+def oks(pred: np.ndarray, gt: np.ndarray, area: np.ndarray, k: np.ndarray,
+        swaps: Sequence[tuple[int, int]] = ()) -> np.ndarray:
+    """Object keypoint similarity (paper's formula) of pred (N, K, 2) vs gt (M, K, 3) -> (N, M).
+
+    area (M,): s^2 = box W x H; k (K,) or (M, K): per-keypoint constants. A gt
+    with no visible keypoint gets 0. ``swaps`` lists keypoint pairs that may be
+    exchanged (the jaws): the better assignment counts.
+    """
+    k = np.broadcast_to(np.asarray(k, float), (gt.shape[0], gt.shape[1]))
+    vis = gt[None, :, :, 2] > 0                                       # (1, M, K)
+    nvis = vis.sum(-1)
+    denom = 2 * area[None, :, None] * k[None] ** 2 + np.spacing(1)
+
+    def one(p):
+        d2 = ((p[:, None, :, :] - gt[None, :, :, :2]) ** 2).sum(-1)  # (N, M, K)
+        return (np.exp(-d2 / denom) * vis).sum(-1) / np.maximum(nvis, 1)
+
+    best = one(pred)
+    for i, j in swaps:
+        perm = np.arange(pred.shape[1])
+        perm[[i, j]] = perm[[j, i]]
+        best = np.maximum(best, one(pred[:, perm]))
+    return np.where(nvis > 0, best, 0.0)
+
+
+def greedy_match(sim: np.ndarray, gt_ignore: np.ndarray, thresholds: np.ndarray = THRESHOLDS):
+    """COCOeval's matching. sim (D, G) with D sorted by score (descending) ->
+    (matched gt index per threshold and det (T, D), -1 for none; det ignored (T, D))."""
+    nd, ng = sim.shape
+    order = np.argsort(gt_ignore, kind="mergesort")                   # not-ignored ground truth first
+    sim, ig = sim[:, order], gt_ignore[order]
+    m_out = -np.ones((len(thresholds), nd), int)
+    dt_ig = np.zeros((len(thresholds), nd), bool)
+    for t, thr in enumerate(thresholds):
+        taken = np.zeros(ng, bool)
+        for d in range(nd):
+            best, m = min(thr, 1 - 1e-10), -1
+            for g in range(ng):
+                if taken[g]:
+                    continue
+                if m > -1 and not ig[m] and ig[g]:
+                    break
+                if sim[d, g] < best:
+                    continue
+                best, m = sim[d, g], g
+            if m > -1:
+                taken[m] = True
+                dt_ig[t, d] = ig[m]
+                m_out[t, d] = order[m]
+    return m_out, dt_ig
+
+
+def coco_ap(scores: np.ndarray, tp: np.ndarray, ignore: np.ndarray, n_gt: int) -> np.ndarray:
+    """101-point AP per threshold as COCOeval.accumulate. scores (D,), tp/ignore (T, D) -> (T,), NaN when n_gt is 0."""
+    if n_gt == 0:
+        return np.full(tp.shape[0], np.nan)
+    order = np.argsort(-scores, kind="mergesort")
+    tp, ignore = tp[:, order], ignore[:, order]
+    tps = np.cumsum(tp & ~ignore, 1, dtype=float)
+    fps = np.cumsum(~tp & ~ignore, 1, dtype=float)
+    ap = np.zeros(tp.shape[0])
+    for t in range(tp.shape[0]):
+        rc = tps[t] / n_gt
+        pr = tps[t] / (tps[t] + fps[t] + np.spacing(1))
+        pr = np.maximum.accumulate(pr[::-1])[::-1] if pr.size else pr
+        idx = np.searchsorted(rc, RECALL_POINTS, side="left")
+        q = np.where(idx < pr.size, pr[np.minimum(idx, max(pr.size - 1, 0))] if pr.size else 0.0, 0.0)
+        ap[t] = q.mean()
+    return ap
+
+
+@dataclass
+class _Tally:
+    """Per class and kind (box or pose): detections' scores and matches over all images."""
+
+    scores: list
+    tp: list
+    ignore: list
+    n_gt: int = 0
+
+
+def score(preds: Sequence[Objects], truths: Sequence[Objects], sigmas, nc: int, conf_threshold: float,
+          max_dets: int = 100, symmetric_jaws: bool = True) -> dict:
+    """Box and pose P, R, mAP@50, mAP@50:95 per class and overall, and keypoint pixel errors.
+
+    preds[i].kpts (N, K, 3) carry x, y, confidence; truths[i].kpts x, y, v.
+    """
+    sig = np.asarray(sigmas, float)
+    swaps = [JAWS] if symmetric_jaws else []
+    tally = {(kind, c): _Tally([], [], []) for kind in ("box", "pose") for c in range(nc)}
+    errors: dict[str, list[float]] = {"jaw_px": [], "wrist_px": [], "shaft_px": [], "bean_px": []}
+    for pred, gt in zip(preds, truths):
+        for c in range(nc):
+            g = gt.take(gt.cls == c)
+            p = pred.take(pred.cls == c)
+            p = p.take(np.argsort(-p.score, kind="mergesort")[:max_dets])
+            area = (g.box[:, 2] - g.box[:, 0]) * (g.box[:, 3] - g.box[:, 1])
+            k = sig[c] if sig.ndim == 2 else sig
+            for kind in ("box", "pose"):
+                if kind == "box":
+                    sim, ig = box_iou(p.box, g.box), np.zeros(len(g.cls), bool)
+                else:
+                    sim = oks(p.kpts[..., :2], g.kpts, area, k, swaps)
+                    ig = (g.kpts[..., 2] > 0).sum(-1) == 0
+                m, dt_ig = greedy_match(sim, ig)
+                tl = tally[kind, c]
+                tl.scores.append(p.score)
+                tl.tp.append(m > -1)
+                tl.ignore.append(dt_ig)
+                tl.n_gt += int((~ig).sum())
+                if kind == "box":
+                    sel = (m[0] > -1) & (p.score > conf_threshold)
+                    _pixel_errors(p.kpts[sel, :, :2], g.kpts[m[0][sel]], c, errors)
+    out: dict = {"classes": {}, "conf_threshold": conf_threshold, "max_dets": max_dets}
+    for kind in ("box", "pose"):
+        rows = {}
+        for c in range(nc):
+            tl = tally[kind, c]
+            s = np.concatenate(tl.scores) if tl.scores else np.zeros(0)
+            tp = np.concatenate(tl.tp, 1) if tl.tp else np.zeros((len(THRESHOLDS), 0), bool)
+            ig = np.concatenate(tl.ignore, 1) if tl.ignore else np.zeros_like(tp)
+            ap = coco_ap(s, tp, ig, tl.n_gt)
+            live = (s > conf_threshold) & ~ig[0]
+            ntp = int((tp[0] & live).sum())
+            ndet = int(live.sum())
+            rows[c] = {"precision": ntp / ndet if ndet else (1.0 if tl.n_gt == 0 else 0.0),
+                       "recall": ntp / tl.n_gt if tl.n_gt else float("nan"),
+                       "map50": float(ap[0]), "map50_95": float(np.mean(ap)),
+                       "n_gt": tl.n_gt, "n_det": ndet}
+        valid = [r for r in rows.values() if r["n_gt"] > 0]
+        out[kind] = {key: float(np.mean([r[key] for r in valid])) if valid else float("nan")
+                     for key in ("precision", "recall", "map50", "map50_95")}
+        out[kind]["per_class"] = rows
+    out["median_px"] = {k: (float(np.median(v)) if v else float("nan")) for k, v in errors.items()}
+    out["n_px"] = {k: len(v) for k, v in errors.items()}
+    return out
+
+
+def _pixel_errors(pk: np.ndarray, gk: np.ndarray, c: int, errors: dict) -> None:
+    """Keypoint errors of matched pairs pk (N, K, 2) vs gk (N, K, 3), visible (v > 0) ground truth only."""
+    for p, g in zip(pk, gk):
+        vis = g[:, 2] > 0
+        d = np.linalg.norm(p - g[:, :2], axis=1)
+        if c == 0:
+            a, b = JAWS
+            swapped = np.linalg.norm(p[[b, a]] - g[[a, b], :2], axis=1)
+            direct, cross = d[[a, b]], swapped
+            use = cross if (cross * vis[[a, b]]).sum() < (direct * vis[[a, b]]).sum() else direct
+            errors["jaw_px"] += [float(e) for e, v in zip(use, vis[[a, b]]) if v]
+            if vis[WRIST]:
+                errors["wrist_px"].append(float(d[WRIST]))
+            if vis[3]:
+                errors["shaft_px"].append(float(d[3]))
+        elif vis.any():
+            centre = p.mean(0)
+            errors["bean_px"].append(float(np.linalg.norm(centre - g[vis, :2].mean(0))))
+
+
+def predictions(dets) -> Objects:
+    """Objects from one view's list of appliance.detect.Detection."""
+    if not dets:
+        return Objects.empty()
+    kp = np.stack([np.concatenate([d.keypoints, d.kpt_conf[:, None]], 1) for d in dets])
+    return Objects(np.array([d.cls for d in dets]), np.stack([d.box for d in dets]), kp,
+                   np.array([d.score for d in dets]))
+
+
+def evaluate(detector, data: Path, variants: Iterable[str] = VARIANTS, sigmas=(0.025, 0.025, 0.025, 0.05),
+             conf_threshold: float = 0.35, views: int = 5, limit: int | None = None,
+             symmetric_jaws: bool = True) -> dict:
+    """Run ``detector`` (its conf_threshold should be low, e.g. 0.001) on each variant's images and score them."""
+    import cv2
+
+    result = {"data": str(data), "model": str(getattr(detector, "path", "")),
+              "sigmas": np.asarray(sigmas).tolist(), "symmetric_jaws": symmetric_jaws, "variants": {}}
+    nc = len(detector.names)
+    for var in variants:
+        img_dir, lab_dir = data / "images" / var, data / "labels" / var
+        files = sorted(p for p in img_dir.glob("*") if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+        if not files:
+            raise ApplianceError(f"{img_dir}: no images (expected the validation variant {var}; "
+                                 f"make the dataset with `appliance dataset synth`)")
+        files = files[:limit] if limit else files
+        preds, truths = [], []
+        t0 = time.perf_counter()
+        for i in range(0, len(files), views):
+            ims = [cv2.imread(str(f)) for f in files[i:i + views]]
+            for f, im, dets in zip(files[i:i + views], ims, detector.detect(ims)):
+                preds.append(predictions(dets))
+                hw = im.shape[:2] if im is not None else (480, 640)
+                truths.append(read_labels(lab_dir / (f.stem + ".txt"), hw))
+        r = score(preds, truths, sigmas, nc, conf_threshold, symmetric_jaws=symmetric_jaws)
+        r["images"] = len(files)
+        r["seconds"] = round(time.perf_counter() - t0, 2)
+        result["variants"][var] = r
+    return result
+
+
+def table(result: dict, names: dict[int, str] | None = None) -> str:
+    """A text table shaped like the paper's Table II: variants x (box, pose) x (P, R, mAP50, mAP50-95)."""
+    head = (f"{'variant':<8}{'class':<9}| {'box P':>6} {'R':>6} {'mAP50':>6} {'50-95':>6} "
+            f"| {'pose P':>6} {'R':>6} {'mAP50':>6} {'50-95':>6} | {'jaw px':>6} {'wrist':>6}")
+    lines = [head, "-" * len(head)]
+    for var, r in result["variants"].items():
+        classes = [("all", r["box"], r["pose"])]
+        for c in r["box"]["per_class"]:
+            label = (names or {}).get(int(c), str(c))
+            classes.append((label, r["box"]["per_class"][c], r["pose"]["per_class"][c]))
+        for j, (label, b, p) in enumerate(classes):
+            px = (f"{r['median_px']['jaw_px']:6.2f} {r['median_px']['wrist_px']:6.2f}" if j == 0 else "")
+            lines.append(f"{var if j == 0 else '':<8}{label:<9}| "
+                         + " ".join(f"{b[k]:6.3f}" for k in ("precision", "recall", "map50", "map50_95"))
+                         + " | " + " ".join(f"{p[k]:6.3f}" for k in ("precision", "recall", "map50", "map50_95"))
+                         + f" | {px}")
+    lines.append(f"P and R at confidence > {result.get('conf_threshold', '?')} and IoU/OKS 0.5; "
+                 f"OKS k = {result['sigmas']}; jaw/wrist: median error of matched graspers, px")
+    return "\n".join(lines)
+
+
+def _subcommand(sub, name: str, help_: str):
+    """The sub-subparsers of top-level command ``name``, made if no one made it yet."""
+    import argparse
+
+    parser = sub.choices.get(name) or sub.add_parser(name, help=help_, description=help_)
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action
+    return parser.add_subparsers(dest=f"{name}_command", required=True, metavar="ACTION")
+
+
+def cmd_eval_detector(args) -> int:
+    from .config import load_config
+    from .detect import Detector
+
+    cfg = load_config(getattr(args, "config", None))
+    model = Path(args.model) if args.model else cfg.resolve(cfg.detector.model)
+    det = Detector(model, providers=cfg.detector.providers, conf_threshold=args.min_conf,
+                   iou_threshold=cfg.detector.iou_threshold, threads=cfg.detector.threads)
+    sigmas = np.asarray(args.oks_sigmas if args.oks_sigmas else cfg.detector.oks_sigmas, float)
+    result = evaluate(det, Path(args.data), args.variants, sigmas=sigmas,
+                      conf_threshold=cfg.detector.conf_threshold, limit=args.limit,
+                      symmetric_jaws=not args.ordered_jaws)
+    result["provider"] = det.provider
+    text = table(result, det.names)
+    Path(args.out).write_text(json.dumps(result, indent=1, default=_json_default) + "\n")
+    print(text)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer, np.floating)):
+        return o.item()
+    raise TypeError(type(o).__name__)
+
+
+def register(sub) -> None:
+    """Add ``eval detector`` to the top-level subparsers ``sub``."""
+    ev = _subcommand(sub, "eval", "evaluate parts of the appliance")
+    p = ev.add_parser("detector", help="box and pose P, R, mAP on the validation variants S1-S4 (Table II)")
+    p.add_argument("--config", "-c", help="appliance config TOML (default config/box-5cam.toml)")
+    p.add_argument("--data", default="runs/dataset")
+    p.add_argument("--model", default="", help="ONNX model (default: detector.model from the config)")
+    p.add_argument("--out", default="eval.json")
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    p.add_argument("--limit", type=int, default=None, help="at most this many images per variant")
+    p.add_argument("--min-conf", type=float, default=0.001, help="detector threshold for the mAP sweep")
+    p.add_argument("--oks-sigmas", type=float, nargs="+", help="override detector.oks_sigmas (K values)")
+    p.add_argument("--ordered-jaws", action="store_true",
+                   help="score jaw tips in the model's slot order (as Ultralytics val does)")
+    p.set_defaults(func=cmd_eval_detector)

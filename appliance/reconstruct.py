@@ -1,0 +1,232 @@
+"""Reconstruct: per-view detections -> 3D graspers and beans (paper Sec. III-B).
+
+1. Associate detections across views per class by geometric consistency: a
+   hypothesis is a detection pair from two views, triangulated; other views
+   join with the detection nearest its projection (not by list order).
+2. Graspers: the detector does not order the two jaw tips; choose per view
+   the assignment with the least reprojection error (exhaustive over views).
+3. Triangulate every keypoint with confidence weights and view rejection; the
+   shaft direction by eq. 1-2; the jaw opening angle at the wrist.
+
+Detections are duck-typed: ``.cls``, ``.score``, ``.box`` (4,), ``.keypoints``
+(K, 2) image px, ``.kpt_conf`` (K,). Classes: 0 grasper, 1 bean.
+"""
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from .rig import Rig
+from .triangulate import orient_shaft, project, shaft_direction, triangulate_robust
+
+GRASPER, BEAN = 0, 1
+JAW_A, JAW_B, WRIST, SHAFT = range(4)
+
+
+@dataclass(frozen=True)
+class ToolEstimate:
+    """keypoints_mm (4, 3) NaN = not solved; used (4, V) bool; bpe_px (4,);
+    shaft_dir (3,) unit shaft -> wrist (NaN if unknown); jaw_angle_deg."""
+
+    keypoints_mm: np.ndarray
+    used: np.ndarray
+    bpe_px: np.ndarray
+    shaft_dir: np.ndarray
+    jaw_angle_deg: float
+    uv: np.ndarray            # (V, 4, 2) the detections used, jaw order resolved
+    track_id: int = -1
+    held: bool = False
+
+
+@dataclass(frozen=True)
+class BeanEstimate:
+    position_mm: np.ndarray   # (3,)
+    used: np.ndarray          # (V,) bool
+    bpe_px: float
+    track_id: int = -1
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    tools: tuple[ToolEstimate, ...]
+    beans: tuple[BeanEstimate, ...]
+    bpe_px: float             # BPE_PD over every reconstructed point of this frame set
+    bpe_count: int
+
+
+def _anchor(det) -> np.ndarray:
+    """The point that identifies a detection across views: wrist for a grasper
+    (the jaws are unordered), the centre for a bean."""
+    if det.cls == GRASPER:
+        return np.asarray(det.keypoints[WRIST], float)
+    return np.asarray(det.keypoints, float).mean(axis=0)
+
+
+class Reconstructor:
+    def __init__(self, rig: Rig, reject_threshold_px: float = 8.0, min_views: int = 2,
+                 association_threshold_px: float = 15.0, kpt_conf_threshold: float = 0.3):
+        self.rig = rig
+        self.P = rig.P
+        self.reject_px = reject_threshold_px
+        self.min_views = min_views
+        self.assoc_px = association_threshold_px
+        self.kpt_conf = kpt_conf_threshold
+
+    # ---------------------------------------------------------------- association
+    def associate(self, detections: list[list], cls: int) -> list[dict[int, object]]:
+        """Groups of detections of one class, each {view: detection}, one per view."""
+        V = len(self.rig)
+        pool = [[d for d in (detections[v] or []) if d.cls == cls] for v in range(V)]
+        anchors = [np.array([_anchor(d) for d in p]).reshape(-1, 2) for p in pool]
+        und = [self.rig[v].undistort(anchors[v]) if len(anchors[v]) else anchors[v] for v in range(V)]
+        free = [np.ones(len(p), bool) for p in pool]
+        groups = []
+        while True:
+            best = None
+            for i, j in itertools.combinations(range(V), 2):
+                ai, aj = np.nonzero(free[i])[0], np.nonzero(free[j])[0]
+                if not len(ai) or not len(aj):
+                    continue
+                ii, jj = np.meshgrid(ai, aj, indexing="ij")
+                ii, jj = ii.ravel(), jj.ravel()
+                uv = np.full((V, len(ii), 2), np.nan)
+                uv[i], uv[j] = und[i][ii], und[j][jj]
+                X = triangulate_robust(self.P, uv, threshold_px=1e9).X
+                proj = project(self.P, X)  # (V, H, 2)
+                err_pair = np.maximum(np.linalg.norm(proj[i] - uv[i], axis=-1),
+                                      np.linalg.norm(proj[j] - uv[j], axis=-1))
+                members = np.full((V, len(ii)), -1)
+                members[i], members[j] = ii, jj
+                cost = np.where(np.isfinite(err_pair), err_pair, np.inf)
+                count = np.where(err_pair < self.assoc_px, 2, 0)
+                for v in range(V):
+                    if v in (i, j) or not free[v].any():
+                        continue
+                    cand = np.nonzero(free[v])[0]
+                    d = np.linalg.norm(proj[v][:, None, :] - und[v][cand][None], axis=-1)
+                    k = np.argmin(d, axis=1)
+                    dk = d[np.arange(len(ii)), k]
+                    ok = dk < self.assoc_px
+                    members[v] = np.where(ok, cand[k], -1)
+                    count = count + ok
+                    cost = cost + np.where(ok, dk, 0)
+                for h in np.nonzero(count >= 2)[0]:
+                    key = (-count[h], cost[h] / count[h])
+                    if best is None or key < best[0]:
+                        best = (key, members[:, h].copy())
+            if best is None:
+                break
+            members = best[1]
+            group = {}
+            for v, m in enumerate(members):
+                if m >= 0 and free[v][m]:
+                    group[v] = pool[v][m]
+                    free[v][m] = False
+            if len(group) < 2:
+                break
+            groups.append(group)
+        return groups
+
+    # ---------------------------------------------------------------- graspers
+    def _resolve_jaws(self, uv: np.ndarray) -> np.ndarray:
+        """(V, 4, 2) -> same with jaws swapped per view where that fits the others better."""
+        V = uv.shape[0]
+        views = [v for v in range(V) if np.all(np.isfinite(uv[v, :2]))]
+        if len(views) < 2:
+            return uv
+        rest = views[1:]
+        combos = np.array(list(itertools.product((0, 1), repeat=len(rest))), bool)  # (C, R)
+        C = len(combos)
+        und = self.rig.undistort(uv[:, :2].reshape(V, 2, 2))  # (V, 2, 2)
+        a = np.full((V, C, 2), np.nan)
+        b = np.full((V, C, 2), np.nan)
+        a[views[0]], b[views[0]] = und[views[0], 0], und[views[0], 1]
+        for r, v in enumerate(rest):
+            sw = combos[:, r][:, None]
+            a[v] = np.where(sw, und[v, 1], und[v, 0])
+            b[v] = np.where(sw, und[v, 0], und[v, 1])
+        both = np.concatenate([a, b], axis=1)  # (V, 2C, 2)
+        X = triangulate_robust(self.P, both, threshold_px=self.reject_px).X
+        err = np.linalg.norm(project(self.P, X) - both, axis=-1)  # (V, 2C)
+        err = np.nan_to_num(err, nan=1e3)
+        total = np.minimum(err, 3 * self.reject_px).sum(axis=0)  # robust to one bad view
+        best = np.argmin(total[:C] + total[C:])
+        out = uv.copy()
+        for r, v in enumerate(rest):
+            if combos[best, r]:
+                out[v, [0, 1]] = uv[v, [1, 0]]
+        return out
+
+    def _tool(self, group: dict[int, object]) -> ToolEstimate:
+        V = len(self.rig)
+        uv = np.full((V, 4, 2), np.nan)
+        w = np.zeros((V, 4))
+        for v, d in group.items():
+            conf = np.asarray(d.kpt_conf, float)
+            ok = conf >= self.kpt_conf
+            uv[v][ok] = np.asarray(d.keypoints, float)[ok]
+            w[v] = np.where(ok, conf, 0.0)
+        uv = self._resolve_jaws(uv)
+        # re-attach weights after the jaw swap (both jaws are usually equally confident)
+        for v in range(V):
+            if np.isfinite(uv[v, :2]).all():
+                w[v, :2] = w[v, :2].mean()
+        und = self.rig.undistort(uv)  # (V, 4, 2)
+        tri = triangulate_robust(self.P, und, np.where(w > 0, w, np.nan), self.reject_px, self.min_views)
+        X = tri.X
+        err = np.linalg.norm(self.rig.project(X) - uv, axis=-1)  # distorted px, (V, 4)
+        bpe = np.array([np.nanmean(np.where(tri.used[:, k], err[:, k], np.nan))
+                        if tri.used[:, k].any() else np.nan for k in range(4)])
+        # eq. 1-2: planes through each camera and its wrist-shaft image line
+        sv = [v for v in range(V) if np.isfinite(uv[v, WRIST]).all() and np.isfinite(uv[v, SHAFT]).all()]
+        u = np.full(3, np.nan)
+        if len(sv) >= 2:
+            rw = np.stack([self.rig[v].ray(uv[v, WRIST][None])[0] for v in sv])
+            ra = np.stack([self.rig[v].ray(uv[v, SHAFT][None])[0] for v in sv])
+            u = shaft_direction(rw, ra, np.array([min(w[v, WRIST], w[v, SHAFT]) for v in sv]))
+            if np.isfinite(X[SHAFT]).all() and np.isfinite(X[WRIST]).all():
+                u = orient_shaft(u, X[WRIST], X[SHAFT])
+            elif np.isfinite(X[WRIST]).all():
+                u = u if u[2] < 0 else -u  # shaft comes from above: u points down into the box
+        ang = np.nan
+        if np.isfinite(X[[JAW_A, JAW_B, WRIST]]).all():
+            da, db = X[JAW_A] - X[WRIST], X[JAW_B] - X[WRIST]
+            c = da @ db / (np.linalg.norm(da) * np.linalg.norm(db))
+            ang = float(np.degrees(np.arccos(np.clip(c, -1, 1))))
+        return ToolEstimate(X, tri.used.T.copy(), bpe, u, ang, uv)
+
+    def _bean(self, group: dict[int, object]) -> BeanEstimate:
+        V = len(self.rig)
+        uv = np.full((V, 1, 2), np.nan)
+        w = np.full((V, 1), np.nan)
+        for v, d in group.items():
+            uv[v, 0] = _anchor(d)
+            w[v, 0] = float(d.score)
+        tri = triangulate_robust(self.P, self.rig.undistort(uv), w, self.reject_px, self.min_views)
+        err = np.linalg.norm(self.rig.project(tri.X) - uv, axis=-1)[:, 0]
+        used = tri.used[:, 0]
+        return BeanEstimate(tri.X[0], used, float(err[used].mean()) if used.any() else float("nan"))
+
+    def __call__(self, detections: list[list]) -> Reconstruction:
+        """detections: per view (V lists; None or [] for a missing view)."""
+        if len(detections) != len(self.rig):
+            raise ValueError(f"{len(detections)} views of detections for a rig of {len(self.rig)}")
+        tools = tuple(t for t in (self._tool(g) for g in self.associate(detections, GRASPER))
+                      if np.isfinite(t.keypoints_mm[WRIST]).all() or np.isfinite(t.keypoints_mm[:2]).all())
+        beans = tuple(b for b in (self._bean(g) for g in self.associate(detections, BEAN))
+                      if np.isfinite(b.position_mm).all())
+        sums, count = 0.0, 0
+        for t in tools:
+            for k in range(4):
+                if np.isfinite(t.bpe_px[k]):
+                    n = int(t.used[k].sum())
+                    sums += t.bpe_px[k] * n
+                    count += n
+        for b in beans:
+            if np.isfinite(b.bpe_px):
+                n = int(b.used.sum())
+                sums += b.bpe_px * n
+                count += n
+        return Reconstruction(tools, beans, sums / count if count else float("nan"), count)

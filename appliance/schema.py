@@ -1,0 +1,94 @@
+"""Messages on the wire (Zenoh), versioned pydantic models.
+
+Key space per box (``<p>`` = zenoh.prefix, default "easyvis"; ``<box>`` = box name):
+  <p>/<box>/view/<name>   JPEG of a rendered viewpoint; attachment = FrameMeta JSON
+  <p>/<box>/pose          PoseMessage JSON (express, higher priority)
+  <p>/<box>/stats         StatsMessage JSON, once a second
+  <p>/<box>/status        queryable: StatsMessage JSON on request
+  <p>/<box>/control       ControlMessage JSON from a display (moves a viewpoint)
+  <p>/<box>/alive         liveliness token while the daemon runs
+"""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+SCHEMA_VERSION = 1
+
+
+class _Msg(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class FrameMeta(_Msg):
+    """Travels as the attachment of every view sample."""
+
+    v: int = SCHEMA_VERSION
+    seq: int
+    capture_ns: int           # monotonic capture time of the frame set
+    publish_ns: int           # monotonic time of publication (same host clock)
+    view: str
+    width: int
+    height: int
+
+
+class ToolPose(_Msg):
+    track_id: int
+    keypoints_mm: list[list[float] | None]   # jaw_a, jaw_b, wrist, shaft; None = not reconstructed
+    views_used: list[list[str]]              # per keypoint, the cameras it was solved from
+    bpe_px: list[float | None]               # per keypoint mean back-projection error
+    shaft_direction: list[float] | None      # unit vector shaft -> wrist (paper's u)
+    jaw_angle_deg: float | None
+    held: bool = False                       # true: last pose held through a dropout
+
+
+class BeanPose(_Msg):
+    track_id: int
+    position_mm: list[float]
+    views_used: list[str]
+    bpe_px: float | None
+
+
+class PoseMessage(_Msg):
+    v: int = SCHEMA_VERSION
+    box: str
+    seq: int
+    capture_ns: int
+    tools: list[ToolPose]
+    beans: list[BeanPose]
+    bpe_px: float | None = None              # BPE_PD of this frame set
+
+
+class StageStats(_Msg):
+    median_ms: float
+    p99_ms: float
+
+
+class StatsMessage(_Msg):
+    v: int = SCHEMA_VERSION
+    box: str
+    uptime_s: float
+    frames_in: int
+    frames_processed: int
+    frames_dropped: int
+    deadline_misses: int
+    degrade_level: int
+    fps: float
+    latency: StageStats                      # capture -> publish
+    stages: dict[str, StageStats]
+    bpe_px: float | None
+    views_missing: dict[str, int]            # per camera, frame sets it was missing from
+    provider: str = ""
+    note: str = ""
+
+
+class ControlMessage(_Msg):
+    """Move (or add) a virtual viewpoint at run time."""
+
+    v: int = SCHEMA_VERSION
+    action: Literal["set_viewpoint"] = "set_viewpoint"
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")
+    eye: tuple[float, float, float]
+    target: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    fov_deg: float = Field(60.0, gt=5, lt=170)

@@ -1,0 +1,65 @@
+"""Config files: the shipped ones load; a typo is an error naming the file, key path and what is allowed."""
+from pathlib import Path
+
+import pytest
+
+from appliance.cli import main
+from appliance.config import load_config
+from appliance.errors import ConfigError
+
+CONFIG = Path(__file__).resolve().parents[1] / "config"
+
+
+@pytest.mark.parametrize("name,views", [("box-5cam.toml", 5), ("box-10cam.toml", 10)])
+def test_shipped_configs(name, views):
+    from appliance.runtime import build_rig
+
+    cfg = load_config(CONFIG / name)
+    assert len(build_rig(cfg)) == views
+    assert cfg.zenoh.multicast_scouting is False
+    assert all(e.startswith("tcp/127.0.0.1:") for e in cfg.zenoh.listen)
+
+
+def test_unknown_key_names_file_path_and_allowed(tmp_path):
+    p = tmp_path / "box.toml"
+    p.write_text("[detector]\nmodle = 'x.onnx'\n")
+    with pytest.raises(ConfigError) as e:
+        load_config(p)
+    assert str(e.value) == (f"{p}: detector.modle: unknown key; allowed here: conf_threshold, "
+                            "iou_threshold, kpt_conf_threshold, model, oks_sigmas, providers, threads, type")
+
+
+def test_bad_value_names_allowed_values(tmp_path):
+    p = tmp_path / "box.toml"
+    p.write_text("[source]\ntype = 'usb'\n[source.fake]\nfps = -1\n")
+    with pytest.raises(ConfigError) as e:
+        load_config(p)
+    lines = str(e.value).splitlines()
+    assert f"{p}: source.type: Input should be 'fake', 'v4l2' or 'replay'" in lines
+    assert f"{p}: source.fake.fps: Input should be greater than 0" in lines
+
+
+def test_nested_list_key(tmp_path):
+    p = tmp_path / "box.toml"
+    p.write_text("[[render.viewpoints]]\nname = 'top'\neye = [0, 0, 300]\nfov = 40\n")
+    with pytest.raises(ConfigError, match=r"render.viewpoints.0.fov: unknown key; allowed here: eye, fov_deg, height, name, target, up, width"):
+        load_config(p)
+
+
+def test_not_toml_and_missing(tmp_path):
+    p = tmp_path / "box.toml"
+    p.write_text("[detector\n")
+    with pytest.raises(ConfigError, match=r"box.toml: not valid TOML"):
+        load_config(p)
+    with pytest.raises(ConfigError, match=r"nope.toml: config file not found"):
+        load_config(tmp_path / "nope.toml")
+
+
+def test_config_check_command(tmp_path, capsys):
+    assert main(["config", "check", str(CONFIG / "box-5cam.toml")]) == 0
+    assert "ok" in capsys.readouterr().out
+    bad = tmp_path / "bad.toml"
+    bad.write_text("boxx = 1\n")
+    assert main(["config", "check", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("appliance: error: ") and "boxx: unknown key" in err and "Traceback" not in err

@@ -1,0 +1,89 @@
+"""Reconstruction from (oracle) detections against the simulator's ground truth."""
+import numpy as np
+import pytest
+
+from appliance.oracle import OracleDetector
+from appliance.reconstruct import Reconstructor
+from appliance.sim import Bean, Grasper, Scene
+from appliance.sim.motion import PORTS, BeanDrop
+
+
+def _angle(a, b):
+    return np.degrees(np.arccos(np.clip(abs(a @ b) / np.linalg.norm(a) / np.linalg.norm(b), -1, 1)))
+
+
+@pytest.fixture(scope="module")
+def frames(sim5):
+    clip = BeanDrop(seed=5)
+    out = [sim5.render(clip.scene(t)) for t in np.linspace(1.2, 6.0, 8)]
+    # keep frame sets where the tool is in at least two views (it leaves them while retreating)
+    out = [fs for fs in out if ((fs.truth.visibility[:, 0] == 2).sum(axis=1) >= 2).sum() >= 2]
+    assert len(out) >= 6
+    return out
+
+
+def test_noise_free_reconstruction_is_exact(sim5, frames):
+    rec = Reconstructor(sim5.rig)
+    for fs in frames:
+        r = rec(OracleDetector(seed=1).detect_truth(fs.truth))
+        assert len(r.tools) == 1
+        t, gt = r.tools[0], fs.truth.keypoints_3d[0]
+        # jaws are unordered: compare as a set
+        jaws = min(np.linalg.norm(t.keypoints_mm[[0, 1]] - gt[[0, 1]], axis=1).max(),
+                   np.linalg.norm(t.keypoints_mm[[1, 0]] - gt[[0, 1]], axis=1).max())
+        assert jaws < 1e-6
+        assert np.linalg.norm(t.keypoints_mm[2] - gt[2]) < 1e-6
+        assert _angle(t.shaft_dir, -fs.truth.shaft_axis[0]) < 1e-4
+        assert t.shaft_dir @ -fs.truth.shaft_axis[0] > 0  # oriented shaft -> wrist
+        assert t.jaw_angle_deg == pytest.approx(fs.truth.opening_deg[0], abs=1e-4)
+        assert r.bpe_px < 1e-6
+        # every visible bean, once, at its place
+        n_visible = ((fs.truth.bean_visibility == 2).sum(axis=0) >= 2).sum()
+        assert len(r.beans) == n_visible
+        for b in r.beans:
+            assert np.linalg.norm(fs.truth.beans_3d - b.position_mm, axis=1).min() < 1e-6
+
+
+def test_noisy_reconstruction_meets_targets(sim5, frames):
+    rec = Reconstructor(sim5.rig)
+    err_w, err_dir = [], []
+    for i, fs in enumerate(frames):
+        r = rec(OracleDetector(noise_px=1.0, seed=i).detect_truth(fs.truth))
+        t = r.tools[0]
+        err_w.append(np.linalg.norm(t.keypoints_mm[2] - fs.truth.keypoints_3d[0, 2]))
+        err_dir.append(_angle(t.shaft_dir, fs.truth.shaft_axis[0]))
+        assert 0.3 < r.bpe_px < 2.0
+    assert np.median(err_w) < 1.5
+    assert np.median(err_dir) < 2.0
+
+
+def test_two_graspers_and_beans_are_associated_by_geometry(sim5):
+    g1 = Grasper((-20.0, 5.0, 20.0), PORTS["left"], 10.0, 40.0)
+    g2 = Grasper((25.0, 15.0, 30.0), PORTS["right"], 70.0, 20.0)
+    beans = tuple(Bean((x, y, 2.5)) for x, y in ((-30, -10), (0, 0), (10, 25), (30, -5)))
+    fs = sim5.render(Scene(graspers=(g1, g2), beans=beans))
+    dets = OracleDetector(seed=3).detect_truth(fs.truth)
+    rng = np.random.default_rng(0)
+    for d in dets:
+        rng.shuffle(d)  # order in a view means nothing
+    r = Reconstructor(sim5.rig)(dets)
+    assert len(r.tools) == 2
+    wrists = sorted(t.keypoints_mm[2][0] for t in r.tools)
+    assert wrists == pytest.approx([-20.0, 25.0], abs=1e-6)
+    assert len(r.beans) == 4
+
+
+def test_one_view_bad_and_one_view_only(sim5, frames):
+    fs = frames[3]
+    dets = OracleDetector(seed=4).detect_truth(fs.truth)
+    for d in dets[1]:
+        d.keypoints[:] += 30.0  # a view that is off
+    r = Reconstructor(sim5.rig)(dets)
+    assert np.linalg.norm(r.tools[0].keypoints_mm[2] - fs.truth.keypoints_3d[0, 2]) < 1e-3
+    assert not r.tools[0].used[2, 1]
+    only = [d if v == 0 else [] for v, d in enumerate(dets)]
+    r = Reconstructor(sim5.rig)(only)
+    assert r.tools == () and r.beans == ()
+    assert np.isnan(r.bpe_px)
+    r = Reconstructor(sim5.rig)([[] for _ in range(5)])
+    assert r.tools == () and r.beans == ()
