@@ -84,54 +84,67 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def oks(pred: np.ndarray, gt: np.ndarray, area: np.ndarray, k: np.ndarray,
-        swaps: Sequence[tuple[int, int]] = ()) -> np.ndarray:
+        swaps: Sequence[tuple[int, int]] = (), box: np.ndarray | None = None) -> np.ndarray:
     """Object keypoint similarity (paper's formula) of pred (N, K, 2) vs gt (M, K, 3) -> (N, M).
 
-    area (M,): s^2 = box W x H; k (K,) or (M, K): per-keypoint constants. A gt
-    with no visible keypoint gets 0. ``swaps`` lists keypoint pairs that may be
-    exchanged (the jaws): the better assignment counts.
+    area (M,): s^2 = box W x H; k (K,) or (M, K): per-keypoint constants.
+    ``swaps`` lists keypoint pairs that may be exchanged (the jaws): the better
+    assignment counts. A gt with no visible keypoint (it is ignored in the
+    scores) is compared as COCOeval does, by distance to its box (M, 4) grown
+    by its size on each side; without ``box`` it gets 0.
     """
     k = np.broadcast_to(np.asarray(k, float), (gt.shape[0], gt.shape[1]))
     vis = gt[None, :, :, 2] > 0                                       # (1, M, K)
     nvis = vis.sum(-1)
-    denom = 2 * area[None, :, None] * k[None] ** 2 + np.spacing(1)
+    scale = (k[None] ** 2) * (area[None, :, None] + np.spacing(1)) * 2  # COCOeval's order of operations
 
     def one(p):
         d2 = ((p[:, None, :, :] - gt[None, :, :, :2]) ** 2).sum(-1)  # (N, M, K)
-        return (np.exp(-d2 / denom) * vis).sum(-1) / np.maximum(nvis, 1)
+        return (np.exp(-d2 / scale) * vis).sum(-1) / np.maximum(nvis, 1)
 
     best = one(pred)
     for i, j in swaps:
         perm = np.arange(pred.shape[1])
         perm[[i, j]] = perm[[j, i]]
         best = np.maximum(best, one(pred[:, perm]))
-    return np.where(nvis > 0, best, 0.0)
+    if box is None or nvis.all():
+        return np.where(nvis > 0, best, 0.0)
+    w, h = box[:, 2] - box[:, 0], box[:, 3] - box[:, 1]
+    x0, x1, y0, y1 = box[:, 0] - w, box[:, 2] + w, box[:, 1] - h, box[:, 3] + h
+    px, py = pred[:, None, :, 0], pred[:, None, :, 1]                 # (N, 1, K)
+    dx = np.maximum(0, x0[None, :, None] - px) + np.maximum(0, px - x1[None, :, None])
+    dy = np.maximum(0, y0[None, :, None] - py) + np.maximum(0, py - y1[None, :, None])
+    outside = np.exp(-(dx ** 2 + dy ** 2) / scale).mean(-1)
+    return np.where(nvis > 0, best, outside)
 
 
 def greedy_match(sim: np.ndarray, gt_ignore: np.ndarray, thresholds: np.ndarray = THRESHOLDS):
     """COCOeval's matching. sim (D, G) with D sorted by score (descending) ->
-    (matched gt index per threshold and det (T, D), -1 for none; det ignored (T, D))."""
+    (matched gt index (T, D), -1 for none; det ignored, i.e. matched to an ignored gt (T, D)).
+
+    Each detection takes the unmatched gt it is most similar to (at least the
+    threshold), preferring gt that is not ignored.
+    """
     nd, ng = sim.shape
-    order = np.argsort(gt_ignore, kind="mergesort")                   # not-ignored ground truth first
-    sim, ig = sim[:, order], gt_ignore[order]
     m_out = -np.ones((len(thresholds), nd), int)
     dt_ig = np.zeros((len(thresholds), nd), bool)
+    if nd == 0 or ng == 0:
+        return m_out, dt_ig
+    rows = np.flatnonzero(sim.max(1) >= min(thresholds.min(), 1 - 1e-10))
+    rev = slice(None, None, -1)
     for t, thr in enumerate(thresholds):
+        thr = min(thr, 1 - 1e-10)
         taken = np.zeros(ng, bool)
-        for d in range(nd):
-            best, m = min(thr, 1 - 1e-10), -1
-            for g in range(ng):
-                if taken[g]:
-                    continue
-                if m > -1 and not ig[m] and ig[g]:
-                    break
-                if sim[d, g] < best:
-                    continue
-                best, m = sim[d, g], g
-            if m > -1:
-                taken[m] = True
-                dt_ig[t, d] = ig[m]
-                m_out[t, d] = order[m]
+        for d in rows:
+            ok = ~taken & (sim[d] >= thr)
+            if not ok.any():
+                continue
+            pick = ok & ~gt_ignore if (ok & ~gt_ignore).any() else ok
+            vals = np.where(pick, sim[d], -np.inf)
+            m = ng - 1 - int(np.argmax(vals[rev]))                    # ties: the last, as COCOeval
+            taken[m] = True
+            m_out[t, d] = m
+            dt_ig[t, d] = gt_ignore[m]
     return m_out, dt_ig
 
 
@@ -147,9 +160,11 @@ def coco_ap(scores: np.ndarray, tp: np.ndarray, ignore: np.ndarray, n_gt: int) -
     for t in range(tp.shape[0]):
         rc = tps[t] / n_gt
         pr = tps[t] / (tps[t] + fps[t] + np.spacing(1))
-        pr = np.maximum.accumulate(pr[::-1])[::-1] if pr.size else pr
+        pr = np.maximum.accumulate(pr[::-1])[::-1]                    # precision envelope
         idx = np.searchsorted(rc, RECALL_POINTS, side="left")
-        q = np.where(idx < pr.size, pr[np.minimum(idx, max(pr.size - 1, 0))] if pr.size else 0.0, 0.0)
+        ok = idx < pr.size
+        q = np.zeros(RECALL_POINTS.size)
+        q[ok] = pr[idx[ok]]
         ap[t] = q.mean()
     return ap
 
@@ -185,7 +200,7 @@ def score(preds: Sequence[Objects], truths: Sequence[Objects], sigmas, nc: int, 
                 if kind == "box":
                     sim, ig = box_iou(p.box, g.box), np.zeros(len(g.cls), bool)
                 else:
-                    sim = oks(p.kpts[..., :2], g.kpts, area, k, swaps)
+                    sim = oks(p.kpts[..., :2], g.kpts, area, k, swaps, g.box)
                     ig = (g.kpts[..., 2] > 0).sum(-1) == 0
                 m, dt_ig = greedy_match(sim, ig)
                 tl = tally[kind, c]

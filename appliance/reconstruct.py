@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .rig import Rig
-from .triangulate import orient_shaft, project, shaft_direction, triangulate_robust
+from .triangulate import dlt, orient_shaft, project, shaft_direction, triangulate_robust
 
 GRASPER, BEAN = 0, 1
 JAW_A, JAW_B, WRIST, SHAFT = range(4)
@@ -76,56 +76,71 @@ class Reconstructor:
 
     # ---------------------------------------------------------------- association
     def associate(self, detections: list[list], cls: int) -> list[dict[int, object]]:
-        """Groups of detections of one class, each {view: detection}, one per view."""
+        """Groups of detections of one class, each {view: detection}, one per view.
+
+        Every pair of free detections in two views is a hypothesis: triangulated
+        (all at once), projected into the other views, where the nearest free
+        detection within ``association_threshold_px`` joins. The hypothesis with
+        the most views (then the least mean error) becomes a group; repeat.
+        """
         V = len(self.rig)
         pool = [[d for d in (detections[v] or []) if d.cls == cls] for v in range(V)]
-        anchors = [np.array([_anchor(d) for d in p]).reshape(-1, 2) for p in pool]
-        und = [self.rig[v].undistort(anchors[v]) if len(anchors[v]) else anchors[v] for v in range(V)]
+        und = [self.rig[v].undistort(np.array([_anchor(d) for d in p]).reshape(-1, 2)) for v, p in enumerate(pool)]
         free = [np.ones(len(p), bool) for p in pool]
         groups = []
+        hi, hj, di, dj = [], [], [], []
+        for i, j in itertools.combinations(range(V), 2):
+            if len(pool[i]) and len(pool[j]):
+                ii, jj = np.meshgrid(np.arange(len(pool[i])), np.arange(len(pool[j])), indexing="ij")
+                hi += [i] * ii.size
+                hj += [j] * ii.size
+                di.append(ii.ravel())
+                dj.append(jj.ravel())
+        if not hi:
+            return groups
+        hi, hj = np.array(hi), np.array(hj)
+        di, dj = np.concatenate(di), np.concatenate(dj)
+        H = len(hi)
+        uv = np.full((V, H, 2), np.nan)
+        for v in range(V):
+            m = hi == v
+            uv[v, m] = und[v][di[m]]
+            m = hj == v
+            uv[v, m] = und[v][dj[m]]
+        offset = np.concatenate([[0], np.cumsum([len(p) for p in pool])])[:-1]
+        # every pair triangulated once; the greedy loop below only re-matches
+        X = dlt(self.P, uv, iterations=1)
+        proj = project(self.P, X)  # (V, H, 2)
+        pair_err = np.nan_to_num(np.linalg.norm(proj - uv, axis=-1), nan=0.0).max(axis=0)
+        pair_ok = np.isfinite(X[:, 0]) & (pair_err < self.assoc_px)
         while True:
-            best = None
-            for i, j in itertools.combinations(range(V), 2):
-                ai, aj = np.nonzero(free[i])[0], np.nonzero(free[j])[0]
-                if not len(ai) or not len(aj):
+            flat = np.concatenate(free)
+            ok_pair = pair_ok & flat[offset[hi] + di] & flat[offset[hj] + dj]
+            if not ok_pair.any():
+                break
+            members = np.full((V, H), -1)
+            members[hi, np.arange(H)] = di
+            members[hj, np.arange(H)] = dj
+            count = np.where(ok_pair, 2, 0)
+            cost = np.where(ok_pair, pair_err * 2, np.inf)
+            for v in range(V):
+                cand = np.nonzero(free[v])[0]
+                if not len(cand):
                     continue
-                ii, jj = np.meshgrid(ai, aj, indexing="ij")
-                ii, jj = ii.ravel(), jj.ravel()
-                uv = np.full((V, len(ii), 2), np.nan)
-                uv[i], uv[j] = und[i][ii], und[j][jj]
-                X = triangulate_robust(self.P, uv, threshold_px=1e9).X
-                proj = project(self.P, X)  # (V, H, 2)
-                err_pair = np.maximum(np.linalg.norm(proj[i] - uv[i], axis=-1),
-                                      np.linalg.norm(proj[j] - uv[j], axis=-1))
-                members = np.full((V, len(ii)), -1)
-                members[i], members[j] = ii, jj
-                cost = np.where(np.isfinite(err_pair), err_pair, np.inf)
-                count = np.where(err_pair < self.assoc_px, 2, 0)
-                for v in range(V):
-                    if v in (i, j) or not free[v].any():
-                        continue
-                    cand = np.nonzero(free[v])[0]
-                    d = np.linalg.norm(proj[v][:, None, :] - und[v][cand][None], axis=-1)
-                    k = np.argmin(d, axis=1)
-                    dk = d[np.arange(len(ii)), k]
-                    ok = dk < self.assoc_px
-                    members[v] = np.where(ok, cand[k], -1)
-                    count = count + ok
-                    cost = cost + np.where(ok, dk, 0)
-                for h in np.nonzero(count >= 2)[0]:
-                    key = (-count[h], cost[h] / count[h])
-                    if best is None or key < best[0]:
-                        best = (key, members[:, h].copy())
-            if best is None:
+                d = np.linalg.norm(proj[v][:, None, :] - und[v][cand][None], axis=-1)  # (H, C)
+                k = np.argmin(d, axis=1)
+                dk = d[np.arange(H), k]
+                join = ok_pair & (hi != v) & (hj != v) & (dk < self.assoc_px)
+                members[v] = np.where(join, cand[k], members[v])
+                count += join
+                cost = cost + np.where(join, dk, 0.0)
+            if not (count >= 2).any():
                 break
-            members = best[1]
-            group = {}
-            for v, m in enumerate(members):
-                if m >= 0 and free[v][m]:
-                    group[v] = pool[v][m]
+            best = np.lexsort((cost / np.maximum(count, 1), -count))[0]
+            group = {v: pool[v][m] for v, m in enumerate(members[:, best]) if m >= 0}
+            for v, m in enumerate(members[:, best]):
+                if m >= 0:
                     free[v][m] = False
-            if len(group) < 2:
-                break
             groups.append(group)
         return groups
 
@@ -148,7 +163,7 @@ class Reconstructor:
             a[v] = np.where(sw, und[v, 1], und[v, 0])
             b[v] = np.where(sw, und[v, 0], und[v, 1])
         both = np.concatenate([a, b], axis=1)  # (V, 2C, 2)
-        X = triangulate_robust(self.P, both, threshold_px=self.reject_px).X
+        X = dlt(self.P, both, iterations=1)
         err = np.linalg.norm(project(self.P, X) - both, axis=-1)  # (V, 2C)
         err = np.nan_to_num(err, nan=1e3)
         total = np.minimum(err, 3 * self.reject_px).sum(axis=0)  # robust to one bad view
@@ -197,17 +212,24 @@ class Reconstructor:
             ang = float(np.degrees(np.arccos(np.clip(c, -1, 1))))
         return ToolEstimate(X, tri.used.T.copy(), bpe, u, ang, uv)
 
-    def _bean(self, group: dict[int, object]) -> BeanEstimate:
-        V = len(self.rig)
-        uv = np.full((V, 1, 2), np.nan)
-        w = np.full((V, 1), np.nan)
-        for v, d in group.items():
-            uv[v, 0] = _anchor(d)
-            w[v, 0] = float(d.score)
+    def _beans(self, groups: list[dict[int, object]]) -> list[BeanEstimate]:
+        """All bean groups triangulated in one call (they are independent points)."""
+        if not groups:
+            return []
+        V, N = len(self.rig), len(groups)
+        uv = np.full((V, N, 2), np.nan)
+        w = np.full((V, N), np.nan)
+        for n, group in enumerate(groups):
+            for v, d in group.items():
+                uv[v, n] = _anchor(d)
+                w[v, n] = float(d.score)
         tri = triangulate_robust(self.P, self.rig.undistort(uv), w, self.reject_px, self.min_views)
-        err = np.linalg.norm(self.rig.project(tri.X) - uv, axis=-1)[:, 0]
-        used = tri.used[:, 0]
-        return BeanEstimate(tri.X[0], used, float(err[used].mean()) if used.any() else float("nan"))
+        err = np.linalg.norm(self.rig.project(tri.X) - uv, axis=-1)  # (V, N)
+        out = []
+        for n in range(N):
+            used = tri.used[:, n]
+            out.append(BeanEstimate(tri.X[n], used, float(err[used, n].mean()) if used.any() else float("nan")))
+        return out
 
     def __call__(self, detections: list[list]) -> Reconstruction:
         """detections: per view (V lists; None or [] for a missing view)."""
@@ -215,7 +237,7 @@ class Reconstructor:
             raise ValueError(f"{len(detections)} views of detections for a rig of {len(self.rig)}")
         tools = tuple(t for t in (self._tool(g) for g in self.associate(detections, GRASPER))
                       if np.isfinite(t.keypoints_mm[WRIST]).all() or np.isfinite(t.keypoints_mm[:2]).all())
-        beans = tuple(b for b in (self._bean(g) for g in self.associate(detections, BEAN))
+        beans = tuple(b for b in self._beans(self.associate(detections, BEAN))
                       if np.isfinite(b.position_mm).all())
         sums, count = 0.0, 0
         for t in tools:

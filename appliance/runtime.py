@@ -1,7 +1,17 @@
-"""Builds the parts the config describes: the rig, the camera source."""
+"""Builds the parts a config describes: the rig, the camera source, the detector."""
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+
 from .config import ApplianceConfig
+from .errors import ConfigError
 from .rig import Rig, load_rig
 
 
@@ -12,3 +22,154 @@ def build_rig(cfg: ApplianceConfig) -> Rig:
     from .sim.rigs import sim_rig
 
     return sim_rig(cfg.sim.arrays, cfg.sim.width, cfg.sim.height, cfg.sim.fov_deg)
+
+
+@dataclass
+class Clip:
+    """A pre-rendered bean-drop clip: per frame set the JPEG of every view and the truth."""
+
+    cameras: tuple[str, ...]
+    jpegs: list[list[bytes]]
+    truths: list  # list[GroundTruth]
+    fps: float
+
+
+def cache_dir() -> Path:
+    base = os.environ.get("CACHE_DIRECTORY") or os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "easyvis"
+
+
+def render_clip(cfg: ApplianceConfig, rig: Rig | None = None, frames: int | None = None,
+                use_cache: bool = True, progress=None) -> Clip:
+    """Render (or load from the cache) the fake array's clip of the bean-drop task."""
+    from .sim import Simulator
+    from .sim.rigs import sim_rig
+
+    # the images come from the exact simulated rig; a calibration file (e.g. a
+    # perturbed one) only changes what the reconstruction believes
+    true_rig = sim_rig(cfg.sim.arrays, cfg.sim.width, cfg.sim.height, cfg.sim.fov_deg)
+    n = frames or cfg.source.fake.clip_frames
+    fps = cfg.source.fake.fps
+    key = hashlib.sha256(json.dumps([cfg.sim.model_dump(), n, fps, 3]).encode()).hexdigest()[:16]
+    path = cache_dir() / f"clip-{key}.pkl"
+    if use_cache and path.exists():
+        try:
+            with open(path, "rb") as f:
+                return pickle.load(f)
+        except Exception:  # a stale or truncated cache is simply re-rendered
+            pass
+    from .sim.motion import BeanDrop
+
+    sim = Simulator(true_rig)
+    motion = BeanDrop(seed=cfg.sim.seed, marker=cfg.sim.marker)
+    jpegs, truths = [], []
+    for i in range(n):
+        fs = sim.render(motion.scene(1.0 + i / fps))
+        jpegs.append([cv2.imencode(".jpg", v.image, [cv2.IMWRITE_JPEG_QUALITY, 92])[1].tobytes()
+                      for v in fs.views])
+        truths.append(fs.truth)
+        if progress and i % 30 == 0:
+            progress(f"rendering the simulated box: {i}/{n} frame sets")
+    sim.renderer.release()
+    clip = Clip(tuple(true_rig.names), jpegs, truths, fps)
+    if use_cache:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp")
+            with open(tmp, "wb") as f:
+                pickle.dump(clip, f)
+            tmp.replace(path)
+        except OSError:
+            pass  # a read-only cache only costs the render time next start
+    return clip
+
+
+def build_source(cfg: ApplianceConfig, clip: Clip | None = None, realtime: bool = True):
+    """The camera source of the config (drivers/), and the clip for the fake one."""
+    kind = cfg.source.type
+    if kind == "fake":
+        from drivers.fake import FakeTrocarArray
+
+        clip = clip or render_clip(cfg)
+        f = cfg.source.fake
+        src = FakeTrocarArray(clip.cameras, clip.jpegs, fps=f.fps, synced=f.synced,
+                              clock_offset_ns={k: int(v * 1e6) for k, v in f.clock_offset_ms.items()},
+                              jitter_ns=int(f.jitter_ms * 1e6), drop_rate=f.drop_rate, seed=f.seed,
+                              realtime=realtime, size=(cfg.sim.width, cfg.sim.height))
+        return src, clip
+    if kind == "replay":
+        from drivers.replay import ReplaySource
+
+        if not cfg.source.replay.path:
+            raise ConfigError("source.replay.path: empty; set it to a folder written by `appliance record`")
+        r = cfg.source.replay
+        return ReplaySource(cfg.resolve(r.path), realtime=r.realtime and realtime, loop=r.loop), None
+    if kind == "v4l2":
+        return build_v4l2(cfg), None
+    raise ConfigError(f"source.type: {kind!r} not supported")
+
+
+def build_v4l2(cfg: ApplianceConfig):
+    from drivers import sysfs
+    from drivers.v4l2 import V4L2Camera, V4L2Source
+
+    v = cfg.source.v4l2
+    if not v.cameras:
+        raise ConfigError("source.v4l2.cameras: empty; list each camera with a name and its serial "
+                          "or USB port (see `appliance doctor`, which lists what is plugged in)")
+    devices = sysfs.list_video_devices(root=v.sysfs_root)
+    wanted = {}
+    for c in v.cameras:
+        if c.device:
+            continue
+        wanted[c.name] = f"serial={c.serial}" if c.serial else f"port={c.port}"
+    slots = sysfs.assign_slots(devices, {"array": wanted}) if wanted else {"array": {}}
+    cams = []
+    for c in v.cameras:
+        node = c.device or slots["array"][c.name].node
+        cams.append(V4L2Camera(c.name, node, width=v.width, height=v.height, fps=v.fps, fourcc=v.fourcc,
+                               exposure_us=v.exposure, gain=v.gain, serial=c.serial))
+    sync = None
+    if v.sync == "software":
+        from drivers.sync import SoftwareSync
+
+        sync = SoftwareSync([c.name for c in v.cameras], int(v.sync_tolerance_ms * 1e6))
+    return V4L2Source(cams, sync=sync)
+
+
+class OracleStage:
+    """The oracle detector bound to a fake clip: frame set n -> truth n % len(clip)."""
+
+    provider = "oracle"
+
+    def __init__(self, clip: Clip, noise_px: float = 0.0, seed: int = 0):
+        from .oracle import OracleDetector
+
+        self.clip = clip
+        self.oracle = OracleDetector(noise_px, seed)
+
+    def detect_frameset(self, fs) -> list[list]:
+        truth = self.clip.truths[fs.sequence % len(self.clip.truths)]
+        return self.oracle.detect_truth(truth, [f is not None for f in fs.frames])
+
+
+class ModelStage:
+    """The ONNX pose model on the images of a frame set."""
+
+    def __init__(self, detector):
+        self.detector = detector
+        self.provider = getattr(detector, "provider", "")
+
+    def detect_frameset(self, fs) -> list[list]:
+        return self.detector.detect(fs.images())
+
+
+def build_detector(cfg: ApplianceConfig, clip: Clip | None = None):
+    if cfg.detector.type == "oracle":
+        if clip is None:
+            raise ConfigError("detector.type = \"oracle\" needs source.type = \"fake\" (it reads the "
+                              "simulator's ground truth)")
+        return OracleStage(clip)
+    from .detect import Detector
+
+    return ModelStage(Detector.from_config(cfg.detector, cfg.resolve))

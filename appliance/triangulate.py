@@ -6,6 +6,7 @@ matrices ``P`` are (V, 3, 4). World units are millimetres.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,8 +50,7 @@ def dlt(P: np.ndarray, uv: np.ndarray, weights: np.ndarray | None = None,
     if w is not None:
         seen &= np.isfinite(w) & (w > 0)
     # Condition the world frame: centre on the cameras, 100 mm units.
-    centers = np.array([_center(p) for p in P])
-    c = centers.mean(axis=0) if np.all(np.isfinite(centers)) else np.zeros(3)
+    c = _conditioning_center(P.tobytes(), P.shape[0])
     T = np.eye(4)
     T[:3, :3] *= 100.0
     T[:3, 3] = c
@@ -79,6 +79,13 @@ def dlt(P: np.ndarray, uv: np.ndarray, weights: np.ndarray | None = None,
     X = Y * 100.0 + c
     X[seen.sum(axis=0) < 2] = np.nan
     return X
+
+
+@functools.lru_cache(maxsize=64)
+def _conditioning_center(P_bytes: bytes, V: int) -> np.ndarray:
+    P = np.frombuffer(P_bytes, float).reshape(V, 3, 4)
+    centers = np.array([_center(p) for p in P])
+    return centers.mean(axis=0) if np.all(np.isfinite(centers)) else np.zeros(3)
 
 
 def _center(P: np.ndarray) -> np.ndarray:

@@ -51,8 +51,8 @@ class Viewpoint(Strict):
 
 class Render(Strict):
     background: str = "sim"     # "sim" = the simulated box, or a PLY/OBJ/GLB path
-    viewpoints: list[Viewpoint] = [Viewpoint(name="side", eye=(0.0, -260.0, 120.0),
-                                             target=(0.0, 0.0, 20.0))]
+    viewpoints: list[Viewpoint] = [Viewpoint(name="side", eye=(150.0, -170.0, 110.0),
+                                             target=(0.0, 15.0, 5.0))]
     backprojection: bool = False  # also render each real camera's overlay (Fig. 6)
     jpeg_quality: int = Field(80, ge=10, le=100)
 

@@ -178,7 +178,11 @@ class Renderer:
             else:
                 self._draw("floor", eye4, vp, (1, 1, 1), ID_BOX,
                            tex=self._floor_texture(look.floor_texture))
+                # walls face inwards: culling their back faces lets a viewpoint outside
+                # the box look in through the near wall
+                ctx.enable(moderngl.CULL_FACE)
                 self._draw("walls", eye4, vp, look.wall_color, ID_BOX)
+                ctx.disable(moderngl.CULL_FACE)
                 for cx, cy in scene.cups_mm:
                     T = np.eye(4)
                     T[:2, 3] = (cx, cy)

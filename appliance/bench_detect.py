@@ -1,0 +1,162 @@
+"""``appliance bench detector``: raw 5-view frame sets -> per-view detections, ours vs the stock predictor.
+
+Both run the same ONNX model on the same frames in one process, interleaved
+frame set by frame set so that both see the same machine load. Ours is
+``appliance.detect.Detector`` (one rectangular batch for all views,
+preallocated, numpy decode); the stock one is Ultralytics' ``YOLO.predict``
+on a list of the views (only where ultralytics is importable: run from the
+training venv, ``.venv-train/bin/appliance bench detector``).
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ApplianceError
+
+
+def load_views(data: Path, views: int = 5, variant: str = "S4") -> list[np.ndarray]:
+    """``views`` 640x480 BGR frames from the dataset's validation variant (a stand-in for one frame set)."""
+    import cv2
+
+    files = sorted((data / "images" / variant).glob("*.jpg"))[:views]
+    if len(files) < views:
+        raise ApplianceError(f"{data / 'images' / variant}: need {views} images for a frame set, found "
+                             f"{len(files)}; make the dataset with `appliance dataset synth`")
+    return [cv2.imread(str(f)) for f in files]
+
+
+def _stats(ms: list[float]) -> dict:
+    a = np.asarray(ms)
+    return {"median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)),
+            "mean_ms": float(a.mean()), "n": int(a.size)}
+
+
+def _stock(model: Path, ims, input_hw, conf: float, iou: float):
+    """A callable running Ultralytics' predictor on the views, or the reason it is skipped."""
+    if importlib.util.find_spec("ultralytics") is None:
+        return None, ("skipped: ultralytics is not importable here; run the bench from the training venv "
+                      "(`pip install .[train]`, e.g. `.venv-train/bin/appliance bench detector`) to get "
+                      "the side-by-side with its stock predict()")
+    os.environ.setdefault("YOLO_OFFLINE", "1")
+    from ultralytics import YOLO
+
+    yolo = YOLO(str(model), task="pose")
+    kw = dict(imgsz=list(input_hw), conf=conf, iou=iou, device="cpu", verbose=False, batch=len(ims))
+
+    def run(frames):
+        res = yolo.predict(frames, **kw)
+        # What the appliance needs from it: boxes and keypoints in image px, as numpy.
+        return [(r.boxes.xyxy.numpy(), r.keypoints.data.numpy()) for r in res]
+
+    return run, None
+
+
+def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int = 2, warmup: int = 10,
+          conf: float = 0.35, iou: float = 0.6, stock: bool = True, ablation: bool = False) -> dict:
+    """Median and p99 per frame set for ours (with a stage breakdown) and, if available, the stock predictor."""
+    from .detect import Detector
+
+    ims = load_views(data, views)
+    det = Detector(model, threads=threads, conf_threshold=conf, iou_threshold=iou)
+    runs = {"ours": det.detect}
+    result: dict = {"model": str(model), "views": views, "frame": list(ims[0].shape[:2]),
+                    "input": list(det.input_hw), "threads": threads, "provider": det.provider,
+                    "cpu_count": os.cpu_count(), "load_avg_1m_before": os.getloadavg()[0]}
+    if stock:
+        fn, why = _stock(model, ims, det.input_hw, conf, iou)
+        if fn:
+            runs["stock"] = fn
+        else:
+            result["stock"] = why
+    if ablation:  # what each idea buys: a square input, one call per view
+        sq = Detector(model, threads=threads, conf_threshold=conf, iou_threshold=iou,
+                      input_hw=(max(det.input_hw),) * 2)
+        runs["ours_square"] = sq.detect
+        runs["ours_per_view"] = lambda frames: [det.detect([f])[0] for f in frames]
+    for fn in runs.values():
+        for _ in range(warmup):
+            fn(ims)
+    times: dict[str, list[float]] = {k: [] for k in runs}
+    stages: dict[str, list[float]] = {"letterbox": [], "inference": [], "decode": []}
+    for _ in range(sets):
+        for name, fn in runs.items():   # interleaved: both see the same load
+            t0 = time.perf_counter()
+            fn(ims)
+            times[name].append((time.perf_counter() - t0) * 1e3)
+        # A stage breakdown of ours, on its own frame set.
+        t0 = time.perf_counter()
+        det._ensure_batch(len(ims))
+        boxes = [det._fill(i, im) for i, im in enumerate(ims)]
+        t1 = time.perf_counter()
+        raw = det._infer(det._batch[:len(ims)])
+        t2 = time.perf_counter()
+        for i in range(len(ims)):
+            det._decode(raw[i], boxes[i])
+        t3 = time.perf_counter()
+        for k, a, b in (("letterbox", t0, t1), ("inference", t1, t2), ("decode", t2, t3)):
+            stages[k].append((b - a) * 1e3)
+    for name, ms in times.items():
+        result[name] = _stats(ms)
+    result["ours_stages_median_ms"] = {k: float(np.median(v)) for k, v in stages.items()}
+    result["detections_per_set"] = sum(len(v) for v in det.detect(ims))
+    if "stock" in times:
+        result["speedup_median"] = result["stock"]["median_ms"] / result["ours"]["median_ms"]
+    result["load_avg_1m_after"] = os.getloadavg()[0]
+    return result
+
+
+def report(r: dict) -> str:
+    lines = [f"detector bench: {r['views']} views of {r['frame'][1]}x{r['frame'][0]} -> input "
+             f"{r['input'][0]}x{r['input'][1]}, {r['provider']}, {r['threads']} threads, "
+             f"{r['cpu_count']} CPUs, load {r['load_avg_1m_before']:.1f}", f"{'':<14}{'median':>9}{'p99':>9}  ms per frame set"]
+    for name in ("ours", "stock", "ours_square", "ours_per_view"):
+        v = r.get(name)
+        if isinstance(v, dict):
+            lines.append(f"{name:<14}{v['median_ms']:9.1f}{v['p99_ms']:9.1f}")
+        elif isinstance(v, str):
+            lines.append(f"{name:<14}{v}")
+    s = r["ours_stages_median_ms"]
+    lines.append(f"ours by stage (median): letterbox {s['letterbox']:.1f}, inference {s['inference']:.1f}, "
+                 f"decode {s['decode']:.1f} ms")
+    if "speedup_median" in r:
+        lines.append(f"ours is {r['speedup_median']:.2f}x faster than the stock predictor (median)")
+    return "\n".join(lines)
+
+
+def cmd_bench_detector(args) -> int:
+    from .config import load_config
+
+    cfg = load_config(getattr(args, "config", None))
+    model = Path(args.model) if args.model else cfg.resolve(cfg.detector.model)
+    r = bench(model, Path(args.data), sets=args.sets, views=args.views, threads=args.threads or cfg.detector.threads,
+              conf=cfg.detector.conf_threshold, iou=cfg.detector.iou_threshold, stock=not args.no_stock,
+              ablation=args.ablation)
+    print(report(r))
+    if args.out:
+        Path(args.out).write_text(json.dumps(r, indent=1) + "\n")
+        print(f"wrote {args.out}")
+    return 0
+
+
+def register(sub) -> None:
+    """Add ``bench detector`` to the top-level subparsers ``sub``."""
+    from .evaluate import _subcommand
+
+    bn = _subcommand(sub, "bench", "measure the speed of parts of the appliance")
+    p = bn.add_parser("detector", help="5-view frame sets -> detections: median and p99, ours vs Ultralytics")
+    p.add_argument("--config", "-c", help="appliance config TOML (default config/box-5cam.toml)")
+    p.add_argument("--data", default="runs/dataset")
+    p.add_argument("--model", default="", help="ONNX model (default: detector.model from the config)")
+    p.add_argument("--sets", type=int, default=300)
+    p.add_argument("--views", type=int, default=5)
+    p.add_argument("--threads", type=int, default=0, help="intra-op threads (default: detector.threads)")
+    p.add_argument("--no-stock", action="store_true", help="leave out Ultralytics' predictor")
+    p.add_argument("--ablation", action="store_true", help="also a square input and one call per view")
+    p.add_argument("--out", default="", help="also write the numbers as JSON")
+    p.set_defaults(func=cmd_bench_detector)

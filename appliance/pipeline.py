@@ -1,0 +1,207 @@
+"""The EasyVis2 pipeline (paper Fig. 1-2): acquire -> detect -> reconstruct -> render -> publish.
+
+Three threads, each handing the newest item to the next through a one-slot
+mailbox, so acquisition never waits on rendering and a slow stage drops stale
+frame sets (counted) instead of falling behind:
+
+    acquire thread:  source.read()                         -> frames mailbox
+    main thread:     detect -> reconstruct -> track -> publish pose -> scene mailbox
+    render thread:   render viewpoints (degrading when late) -> JPEG -> publish views
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .config import ApplianceConfig
+from .messages import pose_message
+from .reconstruct import Reconstruction, Reconstructor
+from .render import NovelViews, load_background
+from .runtime import build_detector, build_rig, build_source
+from .schema import FrameMeta, StatsMessage
+from .stats import Degrader, LoopStats
+from .track import Tracker
+
+log = logging.getLogger("appliance.pipeline")
+
+
+class Mailbox:
+    """One slot; put() replaces an unread item (returns True if it did)."""
+
+    def __init__(self):
+        self._item = None
+        self._cv = threading.Condition()
+
+    def put(self, item) -> bool:
+        with self._cv:
+            replaced = self._item is not None
+            self._item = item
+            self._cv.notify()
+            return replaced
+
+    def get(self, timeout: float):
+        with self._cv:
+            if self._item is None:
+                self._cv.wait(timeout)
+            item, self._item = self._item, None
+            return item
+
+
+@dataclass
+class Processed:
+    fs: object            # drivers.source.FrameSet
+    rec: Reconstruction
+    started_ns: int       # when the main thread took the frame set
+
+
+class Pipeline:
+    def __init__(self, cfg: ApplianceConfig, publisher=None, source=None, clip=None, realtime: bool = True):
+        self.cfg = cfg
+        self.rig = build_rig(cfg)
+        if source is None:
+            source, clip = build_source(cfg, clip, realtime=realtime)
+        self.source, self.clip = source, clip
+        self.detector = build_detector(cfg, clip)
+        r = cfg.reconstruct
+        self.reconstruct = Reconstructor(self.rig, r.reject_threshold_px, r.min_views,
+                                         r.association_threshold_px, cfg.detector.kpt_conf_threshold)
+        self.tracker = Tracker(r.smoothing, r.one_euro_min_cutoff_hz, r.one_euro_beta, r.hold_ms)
+        self.publisher = publisher
+        self.stats = LoopStats(self.rig.names, cfg.pipeline.warmup_frames)
+        self.degrader = Degrader(cfg.pipeline.budget_ms)
+        self.frames, self.scenes = Mailbox(), Mailbox()
+        self.stop = threading.Event()
+        self.first_done = threading.Event()
+        self.novel: NovelViews | None = None
+        self._viewpoint_updates: list = []
+        self.errors: list[str] = []
+
+    # -- acquire ---------------------------------------------------------------
+    def _acquire(self) -> None:
+        while not self.stop.is_set():
+            t0 = time.perf_counter()
+            try:
+                fs = self.source.read(timeout_s=0.5)
+            except Exception as exc:  # a driver fault must not kill the loop: report, retry
+                self._fault("acquire", exc)
+                time.sleep(0.2)
+                continue
+            if fs is None:
+                if getattr(self.source, "finished", False):
+                    self.stop.set()
+                continue
+            self.stats.time("acquire", (time.perf_counter() - t0) * 1e3)
+            with self.stats.lock:
+                self.stats.frames_in += 1
+                for cam in fs.missing:
+                    self.stats.views_missing[cam] = self.stats.views_missing.get(cam, 0) + 1
+            if self.frames.put(fs):
+                with self.stats.lock:
+                    self.stats.dropped += 1
+
+    # -- detect -> reconstruct (main thread) ------------------------------------
+    def step(self, fs) -> Processed:
+        started = time.monotonic_ns()
+        t0 = time.perf_counter()
+        dets = self.detector.detect_frameset(fs)                      # detect
+        t1 = time.perf_counter()
+        rec = self.reconstruct(dets)                                  # reconstruct
+        rec = self.tracker.update(rec, fs.capture_ns / 1e9)
+        t2 = time.perf_counter()
+        self.stats.time("detect", (t1 - t0) * 1e3)
+        self.stats.time("reconstruct", (t2 - t1) * 1e3)
+        if self.publisher is not None:                                # publish (pose first)
+            self.publisher.publish_pose(pose_message(self.cfg.box, fs, rec, self.rig.names))
+        return Processed(fs, rec, started)
+
+    # -- render -> publish (render thread) --------------------------------------
+    def _render(self) -> None:
+        try:
+            self.novel = NovelViews(self.cfg.render, load_background(self.cfg.render.background, self.cfg.resolve))
+        except Exception as exc:
+            self._fault("render", exc)
+            self.stop.set()
+            return
+        while not self.stop.is_set():
+            item = self.scenes.get(timeout=0.5)
+            if item is None:
+                continue
+            try:
+                self._render_one(item)
+            except Exception as exc:
+                self._fault("render", exc)
+
+    def _render_one(self, item: Processed) -> None:
+        level = self.degrader.level
+        t0 = time.perf_counter()
+        views = self.novel.render(item.rec, level)
+        if self.cfg.render.backprojection and level == 0:
+            views += [(f"overlay-{n}", im) for n, im in
+                      self.novel.backproject(item.rec, list(self.rig.cameras), item.fs.images())]
+        t1 = time.perf_counter()
+        q = [cv2.IMWRITE_JPEG_QUALITY, self.cfg.render.jpeg_quality]
+        for name, img in views:
+            jpeg = cv2.imencode(".jpg", img, q)[1].tobytes()
+            if self.publisher is not None:
+                self.publisher.publish_view(name, jpeg, FrameMeta(
+                    seq=item.fs.sequence, capture_ns=item.fs.capture_ns, publish_ns=0, view=name,
+                    width=img.shape[1], height=img.shape[0]))
+        t2 = time.perf_counter()
+        self.stats.time("render", (t1 - t0) * 1e3)
+        self.stats.time("publish", (t2 - t1) * 1e3)
+        now = time.monotonic_ns()
+        frame_ms = (now - item.started_ns) / 1e6
+        level = self.degrader.update(frame_ms)
+        self.stats.level = level
+        self.stats.frame_done((now - item.fs.capture_ns) / 1e6, item.rec.bpe_px,
+                              frame_ms > self.cfg.pipeline.budget_ms)
+        self.first_done.set()
+
+    def _fault(self, stage: str, exc: Exception) -> None:
+        msg = f"{stage}: {type(exc).__name__}: {exc}"
+        if len(self.errors) < 100:
+            self.errors.append(msg)
+        self.stats.note = msg[:200]
+        log.warning("%s", msg)
+
+    def on_control(self, msg) -> None:
+        if self.novel is not None:
+            self.novel.set_viewpoint(msg.name, msg.eye, msg.target, msg.fov_deg)
+
+    def status(self) -> StatsMessage:
+        return StatsMessage(**self.stats.snapshot(self.cfg.box, getattr(self.detector, "provider", "")))
+
+    # -- the loop ----------------------------------------------------------------
+    def run(self, duration_s: float | None = None, on_second=None) -> None:
+        """Run until ``stop`` is set or ``duration_s`` passes; on_second(stats) once a second."""
+        self.source.open()
+        threads = [threading.Thread(target=self._acquire, name="acquire", daemon=True),
+                   threading.Thread(target=self._render, name="render", daemon=True)]
+        for t in threads:
+            t.start()
+        end = None if duration_s is None else time.monotonic() + duration_s
+        next_tick = time.monotonic() + self.cfg.pipeline.stats_interval_s
+        try:
+            while not self.stop.is_set() and (end is None or time.monotonic() < end):
+                fs = self.frames.get(timeout=0.2)
+                if fs is not None:
+                    try:
+                        if self.scenes.put(self.step(fs)):
+                            with self.stats.lock:
+                                self.stats.dropped += 1
+                    except Exception as exc:
+                        self._fault("detect/reconstruct", exc)
+                if time.monotonic() >= next_tick:
+                    next_tick += self.cfg.pipeline.stats_interval_s
+                    if on_second is not None:
+                        on_second(self.status())
+        finally:
+            self.stop.set()
+            for t in threads:
+                t.join(timeout=2.0)
+            self.source.close()
