@@ -31,10 +31,10 @@ def load_views(data: Path, views: int = 5, variant: str = "S4") -> list[np.ndarr
     return [cv2.imread(str(f)) for f in files]
 
 
-def _stats(ms: list[float]) -> dict:
+def _stats(ms: list[float], cpu_ms: list[float]) -> dict:
     a = np.asarray(ms)
     return {"median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)),
-            "mean_ms": float(a.mean()), "n": int(a.size)}
+            "mean_ms": float(a.mean()), "cpu_median_ms": float(np.median(cpu_ms)), "n": int(a.size)}
 
 
 def _stock(model: Path, ims, input_hw, conf: float, iou: float):
@@ -74,27 +74,31 @@ def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int
             runs["stock"] = fn
         else:
             result["stock"] = why
-    if ablation:  # what each idea buys: a square input, one call per view
+    if ablation:  # what each idea buys: a rectangular input, one batch, no spinning
         sq = Detector(model, threads=threads, conf_threshold=conf, iou_threshold=iou,
                       input_hw=(max(det.input_hw),) * 2)
         runs["ours_square"] = sq.detect
+        runs["ours_spinning"] = Detector(model, threads=threads, conf_threshold=conf, iou_threshold=iou,
+                                         spin=True).detect
         runs["ours_per_view"] = lambda frames: [det.detect([f])[0] for f in frames]
     for fn in runs.values():
         for _ in range(warmup):
             fn(ims)
     times: dict[str, list[float]] = {k: [] for k in runs}
+    cpu: dict[str, list[float]] = {k: [] for k in runs}
     stages: dict[str, list[float]] = {"letterbox": [], "inference": [], "decode": []}
     for _ in range(sets):
         for name, fn in runs.items():   # interleaved: both see the same load
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             fn(ims)
             times[name].append((time.perf_counter() - t0) * 1e3)
+            cpu[name].append((time.process_time() - c0) * 1e3)
         # A stage breakdown of ours, on its own frame set.
         t0 = time.perf_counter()
         det._ensure_batch(len(ims))
         boxes = [det._fill(i, im) for i, im in enumerate(ims)]
         t1 = time.perf_counter()
-        raw = det._infer(det._batch[:len(ims)])
+        raw = det._infer(len(ims))
         t2 = time.perf_counter()
         for i in range(len(ims)):
             det._decode(raw[i], boxes[i])
@@ -102,7 +106,7 @@ def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int
         for k, a, b in (("letterbox", t0, t1), ("inference", t1, t2), ("decode", t2, t3)):
             stages[k].append((b - a) * 1e3)
     for name, ms in times.items():
-        result[name] = _stats(ms)
+        result[name] = _stats(ms, cpu[name])
     result["ours_stages_median_ms"] = {k: float(np.median(v)) for k, v in stages.items()}
     result["detections_per_set"] = sum(len(v) for v in det.detect(ims))
     if "stock" in times:
@@ -114,11 +118,11 @@ def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int
 def report(r: dict) -> str:
     lines = [f"detector bench: {r['views']} views of {r['frame'][1]}x{r['frame'][0]} -> input "
              f"{r['input'][0]}x{r['input'][1]}, {r['provider']}, {r['threads']} threads, "
-             f"{r['cpu_count']} CPUs, load {r['load_avg_1m_before']:.1f}", f"{'':<14}{'median':>9}{'p99':>9}  ms per frame set"]
-    for name in ("ours", "stock", "ours_square", "ours_per_view"):
+             f"{r['cpu_count']} CPUs, load {r['load_avg_1m_before']:.1f}", f"{'':<14}{'median':>9}{'p99':>9}{'CPU':>9}  ms per frame set (CPU: process time, all threads)"]
+    for name in ("ours", "stock", "ours_square", "ours_per_view", "ours_spinning"):
         v = r.get(name)
         if isinstance(v, dict):
-            lines.append(f"{name:<14}{v['median_ms']:9.1f}{v['p99_ms']:9.1f}")
+            lines.append(f"{name:<14}{v['median_ms']:9.1f}{v['p99_ms']:9.1f}{v['cpu_median_ms']:9.1f}")
         elif isinstance(v, str):
             lines.append(f"{name:<14}{v}")
     s = r["ours_stages_median_ms"]

@@ -75,6 +75,16 @@ def cmd_train(args) -> int:
     return 0
 
 
+def subcommand_group(sub, name: str, help_: str):
+    """The sub-subparsers of top-level command ``name`` (``eval``, ``bench``), made once;
+    stage modules add their actions to it."""
+    parser = sub.choices.get(name) or sub.add_parser(name, help=help_, description=help_)
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action
+    return parser.add_subparsers(dest=f"{name}_command", required=True, metavar="ACTION")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="appliance", description="EasyVis real-time 3D visualization appliance")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -121,7 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from . import cli_more
 
-    cli_more.register(add, with_config)
+    cli_more.register(sub, add, with_config)
     return p
 
 

@@ -175,16 +175,18 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float, max_det: in
     return np.asarray(keep, dtype=np.int64)
 
 
-def _make_session(path: Path, providers: Sequence[str], threads: int, input_hw, max_views: int):
+def _make_session(path: Path, providers: Sequence[str], threads: int, spin: bool,
+                  trt_shape: tuple[str, int, tuple[int, int]] | None = None):
+    """An ONNX Runtime session on the providers of ``providers`` that are present, in that order."""
     import onnxruntime as ort
 
     if not path.is_file():
         raise ModelError(f"{path}: model file not found; set detector.model in the config or export "
                          f"one with `appliance train --export {path}`")
-    available = ort.get_available_providers()
     unknown = [p for p in providers if p not in PROVIDERS]
     if unknown:
         raise ModelError(f"{path}: unknown execution provider(s) {unknown}; choose from {list(PROVIDERS)}")
+    available = ort.get_available_providers()
     chosen = [p for p in providers if p in available]
     if not chosen:
         log.warning("none of the execution providers %s is available (have %s): using CPU",
@@ -196,16 +198,20 @@ def _make_session(path: Path, providers: Sequence[str], threads: int, input_hw, 
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
     opts.log_severity_level = 3
-    plist = []
+    if not spin:
+        # Idle pool threads otherwise busy-wait after each op; on 2 cores shared with capture and
+        # rendering that spinning costs more than it saves (measured: bench detector --ablation).
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    plist: list = []
     for p in chosen:
-        if p == "TensorrtExecutionProvider":
-            h, w = input_hw
+        if p == "TensorrtExecutionProvider" and trt_shape:
+            name, views, (h, w) = trt_shape
             cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "easyvis" / "trt"
             plist.append((p, {"trt_fp16_enable": True, "trt_engine_cache_enable": True,
                               "trt_engine_cache_path": str(cache),
-                              "trt_profile_min_shapes": f"images:1x3x{h}x{w}",
-                              "trt_profile_opt_shapes": f"images:{max_views}x3x{h}x{w}",
-                              "trt_profile_max_shapes": f"images:{max_views}x3x{h}x{w}"}))
+                              "trt_profile_min_shapes": f"{name}:1x3x{h}x{w}",
+                              "trt_profile_opt_shapes": f"{name}:{views}x3x{h}x{w}",
+                              "trt_profile_max_shapes": f"{name}:{views}x3x{h}x{w}"}))
         else:
             plist.append(p)
     try:
@@ -228,14 +234,13 @@ class Detector:
                  conf_threshold: float = 0.35, iou_threshold: float = 0.6, threads: int = 2,
                  *, frame_hw: tuple[int, int] = (480, 640), input_hw: tuple[int, int] | None = None,
                  max_det: int = 100, max_views: int = 8, kpt_shape: tuple[int, int] = (4, 3),
-                 names: Sequence[str] | None = CLASSES) -> None:
+                 names: Sequence[str] | None = CLASSES, spin: bool = False) -> None:
         self.path = Path(model)
         self.conf_threshold = float(conf_threshold)
         self.iou_threshold = float(iou_threshold)
         self.max_det = int(max_det)
-        # The input size is needed before the session for TensorRT's profile; peek at the metadata first.
-        self.session = _make_session(self.path, list(providers), int(threads),
-                                     input_hw or (256, 320), max_views)
+        providers = list(providers)
+        self.session = _make_session(self.path, providers, int(threads), spin)
         self.info = info = read_model_info(self.session, self.path)
         if info.kpt_shape != tuple(kpt_shape):
             raise ModelError(f"{self.path}: model has kpt_shape {list(info.kpt_shape)}, the appliance needs "
@@ -248,15 +253,21 @@ class Detector:
         elif not info.dynamic and tuple(input_hw) != info.imgsz:
             raise ModelError(f"{self.path}: model has a fixed input {info.imgsz}, not {tuple(input_hw)}")
         self.input_hw = tuple(int(x) for x in input_hw)
+        if "TensorrtExecutionProvider" in self.session.get_providers():
+            # TensorRT builds its engine for a shape range: now that the input is known, say which.
+            self.session = _make_session(self.path, providers, int(threads), spin,
+                                         trt_shape=(info.input_name, max_views, self.input_hw))
         self.provider = self.session.get_providers()[0]
         self.names = info.names
         self.nk = info.kpt_shape[0]
         self.rejected: Counter[str] = Counter()
         self._warned: set[tuple[int, str]] = set()
+        self._output = self.session.get_outputs()[0].name
         self._batch = np.empty((0, 3, *self.input_hw), np.float32)
+        self._slot_hw: list[tuple[int, int] | None] = []
         self._boxes: dict[tuple[int, int], Letterbox] = {}
         self._resized: dict[tuple[int, int], np.ndarray] = {}
-        self._output = self.session.get_outputs()[0].name
+        self._bound: dict[int, tuple[object, np.ndarray]] = {}
 
     @classmethod
     def from_config(cls, cfg, resolve: Callable[[str], Path] = Path, **kwargs) -> Detector:
@@ -286,10 +297,11 @@ class Detector:
             log.warning("view %d: frame refused: %s (no detections for it)", view, reason)
 
     def _ensure_batch(self, n: int) -> np.ndarray:
+        """The (n, 3, H, W) batch, made once for the most views seen (not per frame set)."""
         if self._batch.shape[0] < n:
             self._batch = np.full((n, 3, *self.input_hw), PAD_VALUE / 255.0, np.float32)
-            self._boxes.clear()  # padding of every slot is fresh
-            self._slot_shape: list[tuple[int, int] | None] = [None] * n
+            self._slot_hw = [None] * n
+            self._bound.clear()
         return self._batch
 
     def _fill(self, slot: int, image: np.ndarray) -> Letterbox:
@@ -299,9 +311,9 @@ class Detector:
             lb = self._boxes[hw] = Letterbox.fit(hw, self.input_hw)
             self._resized[hw] = np.empty((lb.nh, lb.nw, 3), np.uint8)
         dst = self._batch[slot]
-        if self._slot_shape[slot] != hw:  # a different placement: repaint the padding once
+        if self._slot_hw[slot] != hw:  # a different placement: repaint the padding once
             dst.fill(PAD_VALUE / 255.0)
-            self._slot_shape[slot] = hw
+            self._slot_hw[slot] = hw
         if (lb.nh, lb.nw) == hw:
             resized = image
         else:
@@ -328,23 +340,40 @@ class Detector:
             return out
         self._ensure_batch(len(present))
         boxes = [self._fill(slot, images[v]) for slot, v in enumerate(present)]
-        raw = self._infer(self._batch[:len(present)])
+        raw = self._infer(len(present))
         for slot, v in enumerate(present):
             out[v] = self._decode(raw[slot], boxes[slot])
         return out
 
-    def _infer(self, batch: np.ndarray) -> np.ndarray:
+    def _infer(self, n: int) -> np.ndarray:
+        """Raw output (n, 4 + nc + 3K, A) for the first n slots of the batch."""
+        import onnxruntime as ort
+
+        batch = self._batch[:n]
         b = self.info.batch
-        if b is None or b == batch.shape[0]:
-            return self.session.run([self._output], {self.info.input_name: batch})[0]
-        # A fixed-batch export: run it in chunks of its batch size.
-        parts = []
-        for i in range(0, batch.shape[0], b):
-            chunk = batch[i:i + b]
-            if chunk.shape[0] < b:
-                chunk = np.concatenate([chunk, np.repeat(chunk[-1:], b - chunk.shape[0], 0)])
-            parts.append(self.session.run([self._output], {self.info.input_name: chunk})[0])
-        return np.concatenate(parts)[:batch.shape[0]]
+        if b is not None and b != n:
+            # A fixed-batch export: run it in chunks of its batch size.
+            parts = []
+            for i in range(0, n, b):
+                chunk = batch[i:i + b]
+                if chunk.shape[0] < b:
+                    chunk = np.concatenate([chunk, np.repeat(chunk[-1:], b - chunk.shape[0], 0)])
+                parts.append(self.session.run([self._output], {self.info.input_name: chunk})[0])
+            return np.concatenate(parts)[:n]
+        bound = self._bound.get(n)
+        if bound is None:
+            # First time with n views: learn the output shape, then bind input and output buffers
+            # so later calls neither allocate nor copy.
+            out = self.session.run([self._output], {self.info.input_name: batch})[0]
+            binding = self.session.io_binding()
+            binding.bind_ortvalue_input(self.info.input_name, ort.OrtValue.ortvalue_from_numpy(batch))
+            buf = np.empty_like(out)
+            binding.bind_ortvalue_output(self._output, ort.OrtValue.ortvalue_from_numpy(buf))
+            self._bound[n] = (binding, buf)
+            return out
+        binding, buf = bound
+        self.session.run_with_iobinding(binding)
+        return buf
 
     def decode(self, pred: np.ndarray, frame_hw: tuple[int, int]) -> list[Detection]:
         """Detections from one view's raw output ``(4 + nc + 3K, A)`` for a frame of ``frame_hw``."""

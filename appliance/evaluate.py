@@ -211,7 +211,7 @@ def score(preds: Sequence[Objects], truths: Sequence[Objects], sigmas, nc: int, 
                 if kind == "box":
                     sel = (m[0] > -1) & (p.score > conf_threshold)
                     _pixel_errors(p.kpts[sel, :, :2], g.kpts[m[0][sel]], c, errors)
-    out: dict = {"classes": {}, "conf_threshold": conf_threshold, "max_dets": max_dets}
+    out: dict = {"conf_threshold": conf_threshold, "max_dets": max_dets}
     for kind in ("box", "pose"):
         rows = {}
         for c in range(nc):
@@ -272,6 +272,7 @@ def evaluate(detector, data: Path, variants: Iterable[str] = VARIANTS, sigmas=(0
     import cv2
 
     result = {"data": str(data), "model": str(getattr(detector, "path", "")),
+              "names": {int(k): v for k, v in detector.names.items()}, "conf_threshold": conf_threshold,
               "sigmas": np.asarray(sigmas).tolist(), "symmetric_jaws": symmetric_jaws, "variants": {}}
     nc = len(detector.names)
     for var in variants:
@@ -342,16 +343,21 @@ def cmd_eval_detector(args) -> int:
                       symmetric_jaws=not args.ordered_jaws)
     result["provider"] = det.provider
     text = table(result, det.names)
-    Path(args.out).write_text(json.dumps(result, indent=1, default=_json_default) + "\n")
+    Path(args.out).write_text(json.dumps(_plain(result), indent=1, allow_nan=False) + "\n")
     print(text)
     print(f"wrote {args.out}")
     return 0
 
 
-def _json_default(o):
+def _plain(o):
+    """JSON-ready: numpy scalars to Python, NaN (no ground truth) to null."""
+    if isinstance(o, dict):
+        return {str(k): _plain(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_plain(v) for v in o]
     if isinstance(o, (np.integer, np.floating)):
-        return o.item()
-    raise TypeError(type(o).__name__)
+        o = o.item()
+    return None if isinstance(o, float) and not np.isfinite(o) else o
 
 
 def register(sub) -> None:

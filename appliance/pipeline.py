@@ -84,7 +84,6 @@ class Pipeline:
     # -- acquire ---------------------------------------------------------------
     def _acquire(self) -> None:
         while not self.stop.is_set():
-            t0 = time.perf_counter()
             try:
                 fs = self.source.read(timeout_s=0.5)
             except Exception as exc:  # a driver fault must not kill the loop: report, retry
@@ -95,7 +94,8 @@ class Pipeline:
                 if getattr(self.source, "finished", False):
                     self.stop.set()
                 continue
-            self.stats.time("acquire", (time.perf_counter() - t0) * 1e3)
+            # acquire = capture -> frame set in hand (sync, transfer, decode), not the wait
+            self.stats.time("acquire", (time.monotonic_ns() - fs.capture_ns) / 1e6)
             with self.stats.lock:
                 self.stats.frames_in += 1
                 for cam in fs.missing:
@@ -110,7 +110,7 @@ class Pipeline:
         t0 = time.perf_counter()
         dets = self.detector.detect_frameset(fs)                      # detect
         t1 = time.perf_counter()
-        rec = self.reconstruct(dets)                                  # reconstruct
+        rec = self.reconstruct(dets, self.tracker.priors())           # reconstruct
         rec = self.tracker.update(rec, fs.capture_ns / 1e9)
         t2 = time.perf_counter()
         self.stats.time("detect", (t1 - t0) * 1e3)

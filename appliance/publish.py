@@ -272,18 +272,21 @@ class Publisher:
             return self._counts[key]
 
     def _on_query(self, query: zenoh.Query) -> None:
-        self._count("status_queries")
-        try:
-            if self._status is None:
-                raise LookupError("this appliance has no status source")
-            body = StatsMessage.model_validate(self._status()).model_dump_json()
-        except Exception as exc:  # a broken status callback must not take the session down
-            n = self._count("status_errors")
-            if _worth_logging(n):
-                log.warning("status query failed: %s", exc, extra=fields(count=n))
-            query.reply_err(f"status unavailable: {exc}")
-            return
-        query.reply(f"{self.base}/status", body, encoding=zenoh.Encoding.APPLICATION_JSON)
+        # ``with``: drop (finalize) the query now, not whenever Python frees it; a traceback kept
+        # by a log handler would otherwise hold it and the asker would wait for its timeout.
+        with query:
+            self._count("status_queries")
+            try:
+                if self._status is None:
+                    raise LookupError("this appliance has no status source")
+                body = StatsMessage.model_validate(self._status()).model_dump_json()
+            except Exception as exc:  # a broken status callback must not take the session down
+                n = self._count("status_errors")
+                if _worth_logging(n):
+                    log.warning("status query failed: %s", _short(exc), extra=fields(count=n))
+                query.reply_err(f"status unavailable: {_short(exc)}")
+                return
+            query.reply(f"{self.base}/status", body, encoding=zenoh.Encoding.APPLICATION_JSON)
 
     def _on_control_sample(self, sample: zenoh.Sample) -> None:
         try:

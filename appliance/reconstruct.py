@@ -75,7 +75,8 @@ class Reconstructor:
         self.kpt_conf = kpt_conf_threshold
 
     # ---------------------------------------------------------------- association
-    def associate(self, detections: list[list], cls: int) -> list[dict[int, object]]:
+    def associate(self, detections: list[list], cls: int,
+                  priors: np.ndarray | None = None) -> list[dict[int, object]]:
         """Groups of detections of one class, each {view: detection}, one per view.
 
         Every pair of free detections in two views is a hypothesis: triangulated
@@ -88,10 +89,12 @@ class Reconstructor:
         und = [self.rig[v].undistort(np.array([_anchor(d) for d in p]).reshape(-1, 2)) for v, p in enumerate(pool)]
         free = [np.ones(len(p), bool) for p in pool]
         groups = []
+        if priors is not None and len(priors):
+            groups += self._associate_priors(pool, und, free, np.asarray(priors, float))
         hi, hj, di, dj = [], [], [], []
         for i, j in itertools.combinations(range(V), 2):
-            if len(pool[i]) and len(pool[j]):
-                ii, jj = np.meshgrid(np.arange(len(pool[i])), np.arange(len(pool[j])), indexing="ij")
+            if free[i].any() and free[j].any():
+                ii, jj = np.meshgrid(np.nonzero(free[i])[0], np.nonzero(free[j])[0], indexing="ij")
                 hi += [i] * ii.size
                 hj += [j] * ii.size
                 di.append(ii.ravel())
@@ -142,6 +145,34 @@ class Reconstructor:
                 if m >= 0:
                     free[v][m] = False
             groups.append(group)
+        return groups
+
+    def _associate_priors(self, pool, und, free, priors: np.ndarray) -> list[dict[int, object]]:
+        """Fast path: last frame's 3D objects (M, 3) projected into each view claim the
+        nearest free detection within the gate; a prior seen in two views is a group."""
+        V = len(self.rig)
+        proj = project(self.P, priors)  # (V, M, 2) undistorted px
+        members = np.full((V, len(priors)), -1)
+        for v in range(V):
+            if not len(pool[v]):
+                continue
+            d = np.linalg.norm(proj[v][:, None, :] - und[v][None], axis=-1)  # (M, C)
+            d = np.nan_to_num(d, nan=np.inf)
+            for flat in np.argsort(d, axis=None):
+                m, c = np.unravel_index(flat, d.shape)
+                if d[m, c] > 2 * self.assoc_px:
+                    break
+                if members[v, m] < 0 and free[v][c]:
+                    members[v, m] = c
+                    free[v][c] = False
+        groups = []
+        for m in range(len(priors)):
+            views = np.nonzero(members[:, m] >= 0)[0]
+            if len(views) >= 2:
+                groups.append({int(v): pool[v][members[v, m]] for v in views})
+            else:
+                for v in views:  # not enough: give the detection back to the search
+                    free[v][members[v, m]] = True
         return groups
 
     # ---------------------------------------------------------------- graspers
@@ -231,13 +262,15 @@ class Reconstructor:
             out.append(BeanEstimate(tri.X[n], used, float(err[used, n].mean()) if used.any() else float("nan")))
         return out
 
-    def __call__(self, detections: list[list]) -> Reconstruction:
-        """detections: per view (V lists; None or [] for a missing view)."""
+    def __call__(self, detections: list[list], priors: dict[int, np.ndarray] | None = None) -> Reconstruction:
+        """detections: per view (V lists; None or [] for a missing view). priors:
+        per class, last frame's 3D anchors (M, 3) (wrists, bean centres) to match first."""
+        priors = priors or {}
         if len(detections) != len(self.rig):
             raise ValueError(f"{len(detections)} views of detections for a rig of {len(self.rig)}")
-        tools = tuple(t for t in (self._tool(g) for g in self.associate(detections, GRASPER))
+        tools = tuple(t for t in (self._tool(g) for g in self.associate(detections, GRASPER, priors.get(GRASPER)))
                       if np.isfinite(t.keypoints_mm[WRIST]).all() or np.isfinite(t.keypoints_mm[:2]).all())
-        beans = tuple(b for b in self._beans(self.associate(detections, BEAN))
+        beans = tuple(b for b in self._beans(self.associate(detections, BEAN, priors.get(BEAN)))
                       if np.isfinite(b.position_mm).all())
         sums, count = 0.0, 0
         for t in tools:

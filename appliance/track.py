@@ -91,6 +91,15 @@ class Tracker:
             return k[2] if np.isfinite(k[2]).all() else np.nanmean(k[:2], axis=0)
         return est.position_mm
 
+    def priors(self) -> dict[int, np.ndarray]:
+        """Live tracks' 3D anchors per class (0 graspers, 1 beans), for fast association."""
+        out = {}
+        for cls, tracks in ((0, self.tools), (1, self.beans)):
+            pts = [self._anchor(t.last) for t in tracks]
+            pts = [p for p in pts if np.isfinite(p).all()]
+            out[cls] = np.array(pts).reshape(-1, 3)
+        return out
+
     def update(self, rec: Reconstruction, t_s: float) -> Reconstruction:
         tools = self._update(self.tools, list(rec.tools), t_s, 0)
         beans = self._update(self.beans, list(rec.beans), t_s, 1)

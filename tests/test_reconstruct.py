@@ -87,3 +87,19 @@ def test_one_view_bad_and_one_view_only(sim5, frames):
     assert np.isnan(r.bpe_px)
     r = Reconstructor(sim5.rig)([[] for _ in range(5)])
     assert r.tools == () and r.beans == ()
+
+
+def test_priors_give_the_same_groups(sim5, frames):
+    rec = Reconstructor(sim5.rig)
+    fs = frames[2]
+    dets = OracleDetector(noise_px=0.5, seed=9).detect_truth(fs.truth)
+    plain = rec(dets)
+    priors = {0: np.array([t.keypoints_mm[2] for t in plain.tools]) + 1.0,
+              1: np.array([b.position_mm for b in plain.beans]) - 1.0}
+    fast = rec(dets, priors)
+    assert len(fast.tools) == len(plain.tools) and len(fast.beans) == len(plain.beans)
+    np.testing.assert_allclose(sorted(b.position_mm[0] for b in fast.beans),
+                               sorted(b.position_mm[0] for b in plain.beans), atol=1e-9)
+    # a stale prior far from everything does not capture detections
+    far = rec(dets, {1: np.array([[500.0, 500.0, 0.0]])})
+    assert len(far.beans) == len(plain.beans)

@@ -9,12 +9,14 @@ z up out of the board (board frame turned half a turn about x).
 """
 from __future__ import annotations
 
+import ctypes
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.sparse import coo_matrix
+from scipy.sparse import csr_matrix
 
 from ..errors import CalibrationError
 from ..rig import Camera, Rig
@@ -119,85 +121,139 @@ def spanning_tree(poses: np.ndarray, names: tuple[str, ...], root: int) -> tuple
     return T, warnings
 
 
-def _rodrigues(r: np.ndarray) -> np.ndarray:
-    """(N, 3) rotation vectors -> (N, 3, 3) matrices."""
-    th = np.linalg.norm(r, axis=1)[:, None, None]
-    k = r / np.where(th[:, 0] > 1e-12, th[:, 0], 1.0)
-    Kx = np.zeros((len(r), 3, 3))
-    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    Kx = Kx - Kx.transpose(0, 2, 1)
-    return np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx
+@contextmanager
+def one_blas_thread():
+    """Run OpenBLAS single-threaded inside the block.
 
-
-def _project(Xc: np.ndarray, intr: np.ndarray) -> np.ndarray:
-    """Camera-frame points (N, 3), per-point intrinsics (N, 9) -> distorted px (N, 2)."""
-    x, y = Xc[:, 0] / Xc[:, 2], Xc[:, 1] / Xc[:, 2]
-    fx, fy, cx, cy, k1, k2, p1, p2, k3 = intr.T
-    r2 = x * x + y * y
-    rad = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    yd = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    return np.stack([fx * xd + cx, fy * yd + cy], 1)
+    The adjustment's vectors are small (about 40k residuals); OpenBLAS still
+    splits each dot product over threads, and on 2 busy cores (the pipeline or a
+    training run beside us) each norm() then took 3.9 ms instead of 0.012 ms,
+    making the adjustment ~10x slower. Uses threadpoolctl when installed.
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        threadpool_limits = None
+    if threadpool_limits is not None:
+        with threadpool_limits(1, user_api="blas"):
+            yield
+        return
+    libs = []
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = {ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ln.rstrip().endswith(".so")}
+    except OSError:
+        paths = set()
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for suffix in ("64_", "", "_64_"):
+            get = getattr(lib, f"scipy_openblas_get_num_threads{suffix}", None) or \
+                getattr(lib, f"openblas_get_num_threads{suffix}", None)
+            put = getattr(lib, f"scipy_openblas_set_num_threads{suffix}", None) or \
+                getattr(lib, f"openblas_set_num_threads{suffix}", None)
+            if get and put:
+                libs.append((put, get()))
+                put(1)
+                break
+    try:
+        yield
+    finally:
+        for put, n in libs:
+            put(n)
 
 
 def bundle_adjust(T_cam: np.ndarray, T_board: np.ndarray, intr: np.ndarray, uv: np.ndarray,
                   mask: np.ndarray, object_points: np.ndarray, root: int,
-                  refine_intrinsics: bool = False, f_scale_px: float = 1.0, max_nfev: int = 100):
+                  refine_intrinsics: bool = False, f_scale_px: float = 1.0, max_nfev: int = 50):
     """Refine all poses by least squares on the reprojection error (soft_l1 loss).
 
-    T_cam: (V, 4, 4) T_camera_root; T_board: (F, 4, 4) T_root_board; intr: (V, 9);
-    uv: (V, F, M, 2); mask: (V, F, M) observations used. The root camera stays at
-    identity (it fixes the gauge). Returns T_cam, T_board, intr, residuals (V, F, M) px.
+    T_cam: (V, 4, 4) T_camera_root; T_board: (F, 4, 4) T_root_board; intr: (V, 9)
+    fx fy cx cy k1 k2 p1 p2 k3; uv: (V, F, M, 2); mask: (V, F, M) observations used.
+    The root camera stays at identity (it fixes the gauge). Returns T_cam, T_board,
+    intr, residuals (V, F, M) px. The Jacobian is analytic (cv2.composeRT and
+    cv2.projectPoints give the derivatives), sparse: a corner depends on its
+    camera and its board only.
     """
     V, F = mask.shape[:2]
-    vi, fi, mi = np.nonzero(mask)
-    target = uv[vi, fi, mi]
-    cams = [v for v in range(V) if v != root]
-    slot = {v: k for k, v in enumerate(cams)}
-    nc, nb, ni = 6 * len(cams), 6 * F, (N_INTR * V if refine_intrinsics else 0)
+    pairs = [(v, f, np.flatnonzero(mask[v, f])) for v in range(V) for f in range(F) if mask[v, f].any()]
+    slot = {v: k for k, v in enumerate(c for c in range(V) if c != root)}
+    nc, nb = 6 * len(slot), 6 * F
+    n_par = nc + nb + (N_INTR * V if refine_intrinsics else 0)
 
     def pack(T):
         return np.concatenate([cv2.Rodrigues(T[:3, :3])[0].ravel(), T[:3, 3]])
 
-    x0 = np.concatenate([*(pack(T_cam[v]) for v in cams), *(pack(T_board[f]) for f in range(F)),
+    x0 = np.concatenate([*(pack(T_cam[v]) for v in slot), *(pack(T) for T in T_board),
                          intr.ravel() if refine_intrinsics else []])
 
     def unpack(x):
         cp = np.zeros((V, 6))
         for v, k in slot.items():
             cp[v] = x[6 * k:6 * k + 6]
-        bp = x[nc:nc + nb].reshape(F, 6)
         it = x[nc + nb:].reshape(V, N_INTR) if refine_intrinsics else intr
-        return cp, bp, it
+        return cp, x[nc:nc + nb].reshape(F, 6), it
 
-    def residuals(x):
+    # the Jacobian's pattern is fixed: per pair, 2n rows x (board 6 | camera 6 | intrinsics 9) columns
+    rows, cols = [], []
+    start = 0
+    for v, f, ms in pairs:
+        c = [nc + 6 * f + np.arange(6)]
+        if v in slot:
+            c.append(6 * slot[v] + np.arange(6))
+        if refine_intrinsics:
+            c.append(nc + nb + N_INTR * v + np.arange(N_INTR))
+        c = np.concatenate(c)
+        r = start + np.arange(2 * len(ms))
+        rows.append(np.repeat(r, len(c)))
+        cols.append(np.tile(c, len(r)))
+        start += 2 * len(ms)
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    target = np.concatenate([uv[v, f, ms].ravel() for v, f, ms in pairs])
+
+    def model(x, with_jac: bool):
         cp, bp, it = unpack(x)
-        Rc, Rb = _rodrigues(cp[:, :3]), _rodrigues(bp[:, :3])
-        Xr = np.einsum("nij,nj->ni", Rb[fi], object_points[mi]) + bp[fi, 3:]
-        Xc = np.einsum("nij,nj->ni", Rc[vi], Xr) + cp[vi, 3:]
-        return (_project(Xc, it[vi]) - target).ravel()
+        pts, blocks = [], []
+        for v, f, ms in pairs:
+            K = np.array([[it[v, 0], 0, it[v, 2]], [0, it[v, 1], it[v, 3]], [0, 0, 1]])
+            r3, t3, *d = cv2.composeRT(bp[f, :3], bp[f, 3:], cp[v, :3], cp[v, 3:])
+            img, jac = cv2.projectPoints(object_points[ms], r3, t3, K, it[v, 4:])
+            pts.append(img.ravel())
+            if with_jac:
+                dr1, dt1, dr2, dt2, er1, et1, er2, et2 = d   # d(r3|t3)/d(r1 t1 r2 t2)
+                jr, jt = jac[:, :3], jac[:, 3:6]
+                b = [jr @ dr1 + jt @ er1, jr @ dt1 + jt @ et1]
+                if v in slot:
+                    b += [jr @ dr2 + jt @ er2, jr @ dt2 + jt @ et2]
+                if refine_intrinsics:
+                    b.append(jac[:, 6:6 + N_INTR])
+                blocks.append(np.hstack(b).ravel())
+        res = np.concatenate(pts) - target
+        return res, (np.concatenate(blocks) if with_jac else None)
 
-    # each residual pair depends on its camera's pose (+ intrinsics) and its board's pose only
-    n = len(vi)
-    cols = [nc + 6 * fi[:, None] + np.arange(6)]
-    nonroot = np.flatnonzero(vi != root)
-    cam_cols = 6 * np.array([slot.get(v, 0) for v in vi])[:, None] + np.arange(6)
-    if refine_intrinsics:
-        cols.append(nc + nb + N_INTR * vi[:, None] + np.arange(N_INTR))
-    r_idx = [np.repeat(np.arange(n), c.shape[1]) for c in cols] + [np.repeat(nonroot, 6)]
-    c_idx = [c.ravel() for c in cols] + [cam_cols[nonroot].ravel()]
-    r_idx, c_idx = np.concatenate(r_idx), np.concatenate(c_idx)
-    J = coo_matrix((np.ones(2 * len(r_idx), np.int8),
-                    (np.concatenate([2 * r_idx, 2 * r_idx + 1]), np.concatenate([c_idx, c_idx]))),
-                   shape=(2 * n, nc + nb + ni)).tocsr()
-    sol = least_squares(residuals, x0, jac_sparsity=J, loss="soft_l1", f_scale=f_scale_px,
-                        x_scale="jac", method="trf", max_nfev=max_nfev, xtol=1e-10, ftol=1e-10)
+    def fun(x):
+        return model(x, False)[0]
+
+    def jac(x):
+        return csr_matrix((model(x, True)[1], (rows, cols)), shape=(len(target), n_par))
+
+    with one_blas_thread():
+        sol = least_squares(fun, x0, jac=jac, loss="soft_l1", f_scale=f_scale_px, x_scale="jac",
+                            method="trf", tr_solver="lsmr", max_nfev=max_nfev, xtol=1e-10, ftol=1e-9,
+                            # loose inner solves stall on the intrinsics' correlated directions
+                            tr_options={"atol": 1e-10, "btol": 1e-10})
     cp, bp, it = unpack(sol.x)
     T_cam = np.stack([to_T(c[:3], c[3:]) for c in cp])
     T_board = np.stack([to_T(b[:3], b[3:]) for b in bp])
     res = np.full(mask.shape, np.nan)
-    res[mask] = np.linalg.norm(residuals(sol.x).reshape(-1, 2), axis=1)
-    return T_cam, T_board, it, res
+    err = np.linalg.norm(fun(sol.x).reshape(-1, 2), axis=1)
+    k = 0
+    for v, f, ms in pairs:
+        res[v, f, ms] = err[k:k + len(ms)]
+        k += len(ms)
+    return T_cam, T_board, np.array(it, float), res
 
 
 def calibrate_extrinsics(obs: Observations, K: list, dist: list, object_points: np.ndarray,

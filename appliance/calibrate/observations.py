@@ -21,7 +21,8 @@ class Observations:
     names: (V,) cameras; sizes: (V,) (width, height) px; sync: (F,) frame-set indices;
     uv: (V, F, M, 2) distorted pixels of the M board corners, NaN = not seen.
     frames: (V,) frames each camera delivered; marker_frames: (V,) frames with
-    any marker; foreign_ids: (V,) marker ids found that are not on the board.
+    any marker; foreign_ids: (V,) marker ids found that are not on the board;
+    foreign_frames: (V,) frames with such ids (noise makes a few; many mean a wrong board).
     """
 
     names: tuple[str, ...]
@@ -31,6 +32,7 @@ class Observations:
     frames: np.ndarray
     marker_frames: np.ndarray
     foreign_ids: list[set[int]] = field(default_factory=list)
+    foreign_frames: np.ndarray | None = None
 
     @property
     def seen(self) -> np.ndarray:
@@ -44,7 +46,7 @@ class Observations:
     def subset(self, frames: np.ndarray) -> "Observations":
         """These frame sets only (an index or bool mask over F)."""
         return Observations(self.names, self.sizes, self.sync[frames], self.uv[:, frames],
-                            self.frames, self.marker_frames, self.foreign_ids)
+                            self.frames, self.marker_frames, self.foreign_ids, self.foreign_frames)
 
 
 def collect(sets: Iterable[tuple[int, list]], detector: BoardDetector, names: tuple[str, ...],
@@ -56,7 +58,7 @@ def collect(sets: Iterable[tuple[int, list]], detector: BoardDetector, names: tu
     """
     V, M = len(names), detector.n_corners
     sizes: list[tuple[int, int] | None] = [None] * V
-    frames, marker_frames = np.zeros(V, int), np.zeros(V, int)
+    frames, marker_frames, foreign_frames = np.zeros(V, int), np.zeros(V, int), np.zeros(V, int)
     foreign: list[set[int]] = [set() for _ in range(V)]
     board_ids = set(detector.marker_ids.tolist())
     sync, uvs = [], []
@@ -70,8 +72,9 @@ def collect(sets: Iterable[tuple[int, list]], detector: BoardDetector, names: tu
             det = detector.detect(image)
             if len(det.marker_ids):
                 marker_frames[v] += 1
-                if board_ids:
-                    foreign[v] |= set(det.marker_ids.tolist()) - board_ids
+                odd = set(det.marker_ids.tolist()) - board_ids if board_ids else set()
+                foreign[v] |= odd
+                foreign_frames[v] += bool(odd)
             uv[v, det.ids] = det.uv
         if progress is not None:
             progress(index, np.isfinite(uv[..., 0]).sum(-1))
@@ -80,7 +83,8 @@ def collect(sets: Iterable[tuple[int, list]], detector: BoardDetector, names: tu
             uvs.append(uv)
     uv = np.stack(uvs, 1) if uvs else np.full((V, 0, M, 2), np.nan)
     sizes_out = [s or (0, 0) for s in sizes]
-    return Observations(tuple(names), sizes_out, np.asarray(sync, int), uv, frames, marker_frames, foreign)
+    return Observations(tuple(names), sizes_out, np.asarray(sync, int), uv, frames, marker_frames,
+                        foreign, foreign_frames)
 
 
 def check(obs: Observations, board_desc: str = "the board") -> list[str]:
@@ -103,7 +107,8 @@ def check(obs: Observations, board_desc: str = "the board") -> list[str]:
             problems.append(f"camera {name}: never sees {board_desc} in {obs.frames[v]} frames; "
                             f"check that the board is in its view, lit and in focus, and the "
                             f"dictionary and inverted setting (white-on-black print: inverted = true)")
-        elif foreign:
+        elif foreign and obs.foreign_frames is not None and \
+                obs.foreign_frames[v] >= STRAY_MARKER_FRACTION * max(obs.marker_frames[v], 1):
             warnings.append(f"camera {name}: also found marker ids not on the board ({fids}); "
                             f"another board in view, or {WRONG_BOARD_HINT}")
     if problems:

@@ -1,0 +1,117 @@
+"""`appliance bench pipeline`: stage timings of the whole loop, shaped like the paper's
+timing figure, for 5 and 10 views with one 640x480 novel view rendered and
+published to a real Zenoh subscriber on loopback. The fake arrays replay
+pre-rendered clips, so the simulator is not counted. Also the daemon's resident
+memory, sampled once a second (``--duration 600`` for the 10-minute soak).
+"""
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from pathlib import Path
+
+from .config import REPO, load_config
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def bench_one(config: Path, duration_s: float, detector: str, fps: float | None) -> dict:
+    import zenoh
+
+    from .pipeline import Pipeline
+    from .publish import Publisher
+    from .runtime import render_clip
+
+    cfg = load_config(config)
+    port = _free_port()
+    upd = {"zenoh": cfg.zenoh.model_copy(update={"listen": [f"tcp/127.0.0.1:{port}"], "connect": []}),
+           "render": cfg.render.model_copy(update={"viewpoints": cfg.render.viewpoints[:1]})}
+    if detector == "oracle":
+        upd["detector"] = cfg.detector.model_copy(update={"type": "oracle"})
+    if fps:
+        upd["source"] = cfg.source.model_copy(update={"fake": cfg.source.fake.model_copy(update={"fps": fps})})
+    cfg = cfg.model_copy(update=upd)
+    clip = render_clip(cfg)
+    pipe = Pipeline(cfg, clip=clip)
+    pub = Publisher(cfg.zenoh, cfg.box, status=pipe.status, on_control=pipe.on_control)
+    pipe.publisher = pub
+    # a display on the other end of loopback, as an operating-room monitor would be
+    zc = zenoh.Config()
+    zc.insert_json5("mode", '"client"')
+    zc.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    zc.insert_json5("scouting/multicast/enabled", "false")
+    zc.insert_json5("scouting/gossip/enabled", "false")
+    display = zenoh.open(zc)
+    got = {"views": 0, "poses": 0}
+    lock = threading.Lock()
+
+    def on_sample(sample):
+        with lock:
+            got["views" if "/view/" in str(sample.key_expr) else "poses"] += 1
+
+    sub = display.declare_subscriber(f"{cfg.zenoh.prefix}/{cfg.box}/**", on_sample)
+    rss = []
+    pipe.run(duration_s, on_second=lambda s: rss.append(rss_mb()))
+    snap = pipe.status().model_dump()
+    sub.undeclare()
+    display.close()
+    pub.close()
+    half = len(rss) // 2
+    return {"config": str(config), "views": len(pipe.rig), "detector": getattr(pipe.detector, "provider", detector),
+            "source_fps": cfg.source.fake.fps, "duration_s": duration_s, "fps": snap["frames_processed"] / duration_s,
+            "frames_in": snap["frames_in"], "frames_processed": snap["frames_processed"],
+            "frames_dropped": snap["frames_dropped"], "deadline_misses": snap["deadline_misses"],
+            "degrade_level_end": snap["degrade_level"], "latency_ms": snap["latency"], "stages_ms": snap["stages"],
+            "received": got, "rss_mb": {"first": rss[0] if rss else None, "max": max(rss) if rss else None,
+                                        "last": rss[-1] if rss else None,
+                                        "growth_second_half": (rss[-1] - rss[half]) if len(rss) > 2 else None},
+            "errors": pipe.errors[:5]}
+
+
+def format_result(r: dict) -> str:
+    st = "  ".join(f"{k} {v['median_ms']:.1f}/{v['p99_ms']:.1f}" for k, v in r["stages_ms"].items())
+    return (f"{r['views']:>2} views ({r['detector']}): {r['fps']:.1f} frame sets/s of {r['source_fps']:.0f} offered, "
+            f"latency capture->publish median {r['latency_ms']['median_ms']:.1f} ms p99 {r['latency_ms']['p99_ms']:.1f} ms, "
+            f"dropped {r['frames_dropped']}, over budget {r['deadline_misses']}, degrade level {r['degrade_level_end']}\n"
+            f"    stage ms median/p99: {st}\n"
+            f"    display received {r['received']['views']} views, {r['received']['poses']} poses; "
+            f"RSS {r['rss_mb']['first']:.0f} -> {r['rss_mb']['last']:.0f} MB (max {r['rss_mb']['max']:.0f})")
+
+
+def cmd_bench_pipeline(args) -> int:
+    configs = args.config or [str(REPO / "config" / "box-5cam.toml"), str(REPO / "config" / "box-10cam.toml")]
+    results = []
+    for c in configs:
+        r = bench_one(Path(c), args.duration, args.detector, args.fps)
+        print(format_result(r), flush=True)
+        results.append(r)
+    if args.out:
+        Path(args.out).write_text(json.dumps(results, indent=2))
+    return 0
+
+
+def register(sub) -> None:
+    from .cli import subcommand_group
+
+    b = subcommand_group(sub, "bench", "measure the speed of parts of the appliance")
+    p = b.add_parser("pipeline", help="stage timings of the whole loop, 5 and 10 views (fake arrays)")
+    p.add_argument("--config", "-c", action="append", help="config(s) to run (default: 5- and 10-camera)")
+    p.add_argument("--duration", type=float, default=20.0)
+    p.add_argument("--detector", choices=["model", "oracle"], default="model")
+    p.add_argument("--fps", type=float, default=None, help="override the fake arrays' frame rate")
+    p.add_argument("--out", default="")
+    p.set_defaults(func=cmd_bench_pipeline)

@@ -1,0 +1,79 @@
+"""Calibrating the trocar arrays from views of a ChArUco board.
+
+frames (sources) -> corners per camera and frame set (observations) ->
+intrinsics per camera (intrinsics) -> poses in one world frame, bundle-adjusted
+(extrinsics) -> rig TOML + report (report). ``calibrate`` runs the chain on
+observations; ``appliance calibrate`` (cli) runs it on a folder of videos.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+from ..errors import CalibrationError
+from ..rig import Rig
+from .board import BoardDetector, Detection, load_board, write_png
+from .extrinsics import Extrinsics, calibrate_extrinsics
+from .intrinsics import Intrinsics, calibrate_intrinsics
+from .observations import Observations, check, collect
+from .report import Report, make_report
+from .sources import FrameSource, open_source
+
+
+@dataclass
+class Calibration:
+    rig: Rig
+    report: Report
+    extrinsics: Extrinsics
+    intrinsics: list[Intrinsics] | None     # None when the intrinsics were given
+
+
+def calibrate(obs: Observations, detector: BoardDetector, given: Rig | None = None,
+              reference: str | None = None, origin_sync: int | None = None,
+              refine_intrinsics: bool | None = None) -> Calibration:
+    """The rig from board observations.
+
+    given: a rig whose cameras' intrinsics (K, dist) are used as they are; None =
+    calibrate them here. refine_intrinsics: also adjust them in the bundle
+    adjustment (default: only when calibrated here). reference: the camera whose
+    board view sets the world frame (default the first); origin_sync: the frame
+    set whose board lies on the floor (default the reference camera's first good view).
+    """
+    warnings = check(obs, f"the {detector.board.columns} x {detector.board.rows} board")
+    names = obs.names
+    ref = 0 if reference is None else _index(names, reference)
+    intr = None
+    if given is not None:
+        K, dist = [], []
+        for v, n in enumerate(names):
+            if n not in given.names:
+                raise CalibrationError(f"camera {n}: not in the given intrinsics (it has "
+                                       f"{given.names}); rename the video or calibrate without --intrinsics")
+            c = given[n]
+            if tuple(c.size) != tuple(obs.sizes[v]):
+                raise CalibrationError(f"camera {n}: the given intrinsics are for {c.size[0]}x{c.size[1]} "
+                                       f"but its video is {obs.sizes[v][0]}x{obs.sizes[v][1]}; "
+                                       f"record at the calibrated size or calibrate without --intrinsics")
+            K.append(c.K)
+            dist.append(c.dist)
+    else:
+        intr = [calibrate_intrinsics(obs.uv[v], detector.object_points, obs.sizes[v], n)
+                for v, n in enumerate(names)]
+        K, dist = [i.K for i in intr], [i.dist for i in intr]
+    refine = intr is not None if refine_intrinsics is None else refine_intrinsics
+    ext = calibrate_extrinsics(obs, K, dist, detector.object_points, reference=ref,
+                               origin_sync=origin_sync, refine_intrinsics=refine)
+    ext.warnings[:0] = warnings
+    report = make_report(obs, ext, detector.board.square_mm, detector.board.corners_shape, intr)
+    return Calibration(ext.rig, report, ext, intr)
+
+
+def _index(names: tuple[str, ...], name: str) -> int:
+    if name not in names:
+        raise CalibrationError(f"reference camera {name!r} is not one of {list(names)}")
+    return names.index(name)
+
+
+__all__ = ["BoardDetector", "Calibration", "Detection", "Extrinsics", "FrameSource", "Intrinsics",
+           "Observations", "Report", "calibrate", "calibrate_extrinsics", "calibrate_intrinsics",
+           "check", "collect", "load_board", "make_report", "open_source", "write_png"]

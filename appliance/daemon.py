@@ -1,0 +1,83 @@
+"""`appliance run`: the pipeline as a long-running service.
+
+systemd protocol: STATUS= while starting, READY=1 once the first frame set has
+gone all the way through, WATCHDOG=1 only while frame sets keep flowing (a
+stalled pipeline stops the pings and systemd restarts the service), STATUS=
+with the live rate once a second, STOPPING=1 on SIGTERM/SIGINT, then a clean exit.
+"""
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+import time
+
+from .config import ApplianceConfig
+from .logs import setup_logging
+from .notify import Notifier, Watchdog
+
+log = logging.getLogger("appliance.daemon")
+
+
+def run(cfg: ApplianceConfig, duration_s: float | None = None, quiet: bool = False,
+        publish: bool = True) -> int:
+    setup_logging()
+    notifier = Notifier()
+    watchdog = Watchdog(notifier)
+    notifier.status("starting: building the camera source and the model")
+    from .pipeline import Pipeline
+    from .runtime import render_clip
+
+    clip = None
+    if cfg.source.type == "fake":
+        notifier.status("starting: rendering the simulated box (cached after the first start)")
+        clip = render_clip(cfg, progress=lambda m: notifier.status(f"starting: {m}"))
+    pipeline = Pipeline(cfg, clip=clip)
+    publisher = None
+    if publish:
+        from .publish import Publisher
+
+        publisher = Publisher(cfg.zenoh, cfg.box, status=pipeline.status, on_control=pipeline.on_control)
+        pipeline.publisher = publisher
+
+    def _stop(signum, _frame):
+        notifier.stopping(f"stopping on {signal.Signals(signum).name}")
+        pipeline.stop.set()
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGTERM, signal.SIGINT)}
+    state = {"ready": False, "processed": 0}
+
+    def on_second(stats):
+        snap = stats.model_dump()
+        if publisher is not None:
+            publisher.publish_stats(stats)
+        if pipeline.first_done.is_set() and not state["ready"]:
+            notifier.ready(f"running: {snap['fps']:.1f} frame sets/s")
+            state["ready"] = True
+        if snap["frames_processed"] > state["processed"]:  # frames flow: keep the watchdog fed
+            watchdog.maybe_ping()
+        state["processed"] = snap["frames_processed"]
+        notifier.status(f"{snap['fps']:.1f} frame sets/s, latency {snap['latency']['median_ms']:.0f} ms, "
+                        f"L{snap['degrade_level']}, dropped {snap['frames_dropped']}")
+        if not quiet:
+            print(pipeline.stats.line(snap), flush=True)
+
+    log.info("running box %s: %d views, detector %s, zenoh %s %s", cfg.box, len(pipeline.rig),
+             getattr(pipeline.detector, "provider", "?"), cfg.zenoh.mode, cfg.zenoh.listen or cfg.zenoh.connect)
+    t0 = time.monotonic()
+    try:
+        pipeline.run(duration_s, on_second=on_second)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        if publisher is not None:
+            publisher.close()
+        notifier.close()
+    snap = pipeline.status().model_dump()
+    if not quiet:
+        print(f"ran {time.monotonic() - t0:.1f} s: {snap['frames_processed']} frame sets processed, "
+              f"{snap['frames_dropped']} dropped, {snap['deadline_misses']} over budget", file=sys.stderr)
+    if pipeline.errors and not snap["frames_processed"]:
+        log.error("no frame set was processed: %s", pipeline.errors[0])
+        return 1
+    return 0

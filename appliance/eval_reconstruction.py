@@ -1,0 +1,195 @@
+"""`appliance eval reconstruction`: the paper's Table I on the simulator, plus what the
+paper could not measure against ground truth.
+
+Detections (the model's, or the oracle's with pixel noise) are made once per view
+and associated across all views; then for every number of views k = 2..V and
+every combination of k views the keypoints are triangulated (with view
+rejection) and scored: BPE_PD / PPw / PPh (graspers, beans, all), 3D error in mm
+against ground truth (wrist, jaw tips, beans), shaft direction error (degrees)
+and jaw angle error. ``--perturb-deg/--perturb-mm`` reconstructs with a rig whose
+poses are off by that much, so the numbers are not flattered by a perfect rig.
+"""
+from __future__ import annotations
+
+import itertools
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .config import load_config
+from .reconstruct import BEAN, GRASPER, Reconstructor
+from .triangulate import shaft_direction, triangulate_robust
+
+
+def _collect(rig, clip, detect, kpt_conf: float):
+    """Per frame set: associated observations with their ground truth.
+
+    Returns tools: list of (uv (V, 4, 2), w (V, 4), gt (4, 3), gt_opening, gt_axis);
+    beans: list of (uv (V, 2), gt (3,)).
+    """
+    rec = Reconstructor(rig, kpt_conf_threshold=kpt_conf)
+    tools, beans = [], []
+    for i, truth in enumerate(clip.truths):
+        dets = detect(i)
+        for g in rec.associate(dets, GRASPER):
+            t = rec._tool(g)
+            if not np.isfinite(t.keypoints_mm[2]).all() or not len(truth.keypoints_3d):
+                continue
+            j = int(np.argmin(np.linalg.norm(truth.keypoints_3d[:, 2] - t.keypoints_mm[2], axis=1)))
+            w = np.zeros((len(rig), 4))
+            for v, d in g.items():
+                w[v] = np.where(np.asarray(d.kpt_conf) >= kpt_conf, 1.0, 0.0)
+            w[:, :2] = w[:, :2].min(axis=1, keepdims=True)
+            tools.append((t.uv, w, truth.keypoints_3d[j], truth.opening_deg[j], truth.shaft_axis[j]))
+        for g in rec.associate(dets, BEAN):
+            uv = np.full((len(rig), 2), np.nan)
+            for v, d in g.items():
+                uv[v] = np.asarray(d.keypoints, float).mean(axis=0)
+            X = rig.triangulate(uv[:, None])[0]
+            if np.isfinite(X).all() and len(truth.beans_3d):
+                j = int(np.argmin(np.linalg.norm(truth.beans_3d - X, axis=1)))
+                if np.linalg.norm(truth.beans_3d[j] - X) < 15:
+                    beans.append((uv, truth.beans_3d[j]))
+    return tools, beans
+
+
+def _score(rig, views, tools, beans, threshold_px):
+    sub = rig.subset([rig.names[v] for v in views])
+    W, H = rig[0].size
+    out = {}
+    d_tool, d_bean = [], []
+    err = {"wrist": [], "jaw": [], "bean": [], "shaft_deg": [], "jaw_angle_deg": []}
+    if tools:
+        uv = np.stack([t[0][list(views)] for t in tools], axis=1)  # (k, T, 4, 2)
+        w = np.stack([t[1][list(views)] for t in tools], axis=1)   # (k, T, 4)
+        k, T = uv.shape[:2]
+        uvf = np.where(w[..., None] > 0, uv, np.nan).reshape(k, T * 4, 2)
+        tri = triangulate_robust(sub.P, sub.undistort(uvf), None, threshold_px)
+        X = tri.X.reshape(T, 4, 3)
+        d = np.linalg.norm(sub.project(tri.X) - uvf, axis=-1)
+        d_tool = d[tri.used & np.isfinite(d)]
+        gt = np.stack([t[2] for t in tools])
+        err["wrist"] = np.linalg.norm(X[:, 2] - gt[:, 2], axis=1)
+        straight = np.linalg.norm(X[:, :2] - gt[:, :2], axis=-1).max(axis=1)
+        swapped = np.linalg.norm(X[:, [1, 0]] - gt[:, :2], axis=-1).max(axis=1)
+        pick = straight <= swapped
+        jaw = np.where(pick[:, None], np.linalg.norm(X[:, :2] - gt[:, :2], axis=-1),
+                       np.linalg.norm(X[:, [1, 0]] - gt[:, :2], axis=-1))
+        err["jaw"] = jaw.ravel()
+        for n in range(T):
+            ok = np.isfinite(uvf[:, 4 * n + 2]).all(axis=1) & np.isfinite(uvf[:, 4 * n + 3]).all(axis=1)
+            if ok.sum() >= 2:
+                rw = np.stack([sub[v].ray(uvf[v, 4 * n + 2][None])[0] for v in np.nonzero(ok)[0]])
+                ra = np.stack([sub[v].ray(uvf[v, 4 * n + 3][None])[0] for v in np.nonzero(ok)[0]])
+                u = shaft_direction(rw, ra)
+                if np.isfinite(u).all():
+                    err["shaft_deg"].append(np.degrees(np.arccos(min(1.0, abs(u @ tools[n][4])))))
+            if np.isfinite(X[n, :3]).all():
+                da, db = X[n, 0] - X[n, 2], X[n, 1] - X[n, 2]
+                ang = np.degrees(np.arccos(np.clip(da @ db / np.linalg.norm(da) / np.linalg.norm(db), -1, 1)))
+                err["jaw_angle_deg"].append(abs(ang - tools[n][3]))
+    if beans:
+        uv = np.stack([b[0][list(views)] for b in beans], axis=1)  # (k, B, 2)
+        tri = triangulate_robust(sub.P, sub.undistort(uv), None, threshold_px)
+        d = np.linalg.norm(sub.project(tri.X) - uv, axis=-1)
+        d_bean = d[tri.used & np.isfinite(d)]
+        err["bean"] = np.linalg.norm(tri.X - np.stack([b[1] for b in beans]), axis=1)
+    for name, dd in (("bean", d_bean), ("grasper", d_tool)):
+        dd = np.asarray(dd)
+        out[f"BPE_PD_{name}"] = float(dd.mean()) if dd.size else None
+    both = np.concatenate([np.asarray(d_bean), np.asarray(d_tool)])
+    out["BPE_PD"] = float(both.mean()) if both.size else None
+    out["BPE_PPw"] = out["BPE_PD"] / W if both.size else None
+    out["BPE_PPh"] = out["BPE_PD"] / H if both.size else None
+    for k_, v in err.items():
+        v = np.asarray(v, float)
+        v = v[np.isfinite(v)]
+        out[f"{k_}_median"] = float(np.median(v)) if v.size else None
+        out[f"{k_}_mean"] = float(v.mean()) if v.size else None
+    return out
+
+
+def evaluate(config: str | None, frames: int, detector: str, noise_px: float, perturb_deg: float,
+             perturb_mm: float, threshold_px: float, seed: int = 0, progress=print) -> dict:
+    from .runtime import build_rig, render_clip
+    from .sim.rigs import perturb
+
+    cfg = load_config(config)
+    cfg = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"arrays": ["left", "right"]}),
+                                 "calibration": cfg.calibration.model_copy(update={"file": ""})})
+    t0 = time.perf_counter()
+    clip = render_clip(cfg, frames=frames, progress=progress)
+    true_rig = build_rig(cfg)
+    if detector == "oracle":
+        from .oracle import OracleDetector
+
+        oracle = OracleDetector(noise_px, seed)
+        detect = lambda i: oracle.detect_truth(clip.truths[i])  # noqa: E731
+    else:
+        import cv2
+
+        from .detect import Detector
+
+        det = Detector.from_config(cfg.detector, cfg.resolve)
+        detect = lambda i: det.detect([cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR)  # noqa: E731
+                                       for j in clip.jpegs[i]])
+    rig = perturb(true_rig, perturb_deg, perturb_mm, seed) if (perturb_deg or perturb_mm) else true_rig
+    tools, beans = _collect(rig, clip, detect, cfg.detector.kpt_conf_threshold)
+    t1 = time.perf_counter()
+    V = len(rig)
+    table = {}
+    for k in range(2, V + 1):
+        rows = [_score(rig, c, tools, beans, threshold_px) for c in itertools.combinations(range(V), k)]
+        table[k] = {key: (float(np.mean([r[key] for r in rows if r[key] is not None]))
+                          if any(r[key] is not None for r in rows) else None) for key in rows[0]}
+        table[k]["combinations"] = len(rows)
+    one_array = _score(rig, tuple(range(5)), tools, beans, threshold_px)
+    return {"detector": detector if detector != "oracle" else f"oracle (noise {noise_px} px)",
+            "perturbation": {"rot_deg": perturb_deg, "trans_mm": perturb_mm},
+            "frames": frames, "tool_instances": len(tools), "bean_instances": len(beans),
+            "per_views": table, "one_array_5_views": one_array,
+            "seconds": {"detect_and_associate": t1 - t0, "score": time.perf_counter() - t1}}
+
+
+def format_table(res: dict) -> str:
+    f = lambda v, pct=False: "   -  " if v is None else (f"{100 * v:6.3f}%" if pct else f"{v:7.3f}")  # noqa: E731
+    lines = [f"Reconstruction on the simulator: {res['detector']}, calibration perturbed by "
+             f"{res['perturbation']['rot_deg']} deg / {res['perturbation']['trans_mm']} mm, "
+             f"{res['tool_instances']} grasper and {res['bean_instances']} bean instances",
+             "views  BPE_PD bean grasper   avg   BPE_PPw  BPE_PPh | 3D median mm: wrist   jaw  bean | shaft deg | jaw angle deg"]
+    rows = list(res["per_views"].items())[::-1] + [("5 (one array)", res["one_array_5_views"])]
+    for k, r in rows:
+        lines.append(f"{str(k):>5} {f(r['BPE_PD_bean'])} {f(r['BPE_PD_grasper'])} {f(r['BPE_PD'])} "
+                     f"{f(r['BPE_PPw'], True)} {f(r['BPE_PPh'], True)} |        {f(r['wrist_median'])} "
+                     f"{f(r['jaw_median'])} {f(r['bean_median'])} | {f(r['shaft_deg_median'])} | "
+                     f"{f(r['jaw_angle_deg_median'])}")
+    return "\n".join(lines)
+
+
+def cmd_eval_reconstruction(args) -> int:
+    res = evaluate(args.config, args.frames, args.detector, args.noise_px, args.perturb_deg,
+                   args.perturb_mm, args.threshold_px, args.seed)
+    print(format_table(res))
+    if args.out:
+        Path(args.out).write_text(json.dumps(res, indent=2))
+        print(f"wrote {args.out}")
+    return 0
+
+
+def register(sub) -> None:
+    from .cli import subcommand_group
+
+    ev = subcommand_group(sub, "eval", "evaluate parts of the appliance")
+    p = ev.add_parser("reconstruction", help="BPE per number of views (Table I) and 3D error vs ground truth")
+    p.add_argument("--config", "-c")
+    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--detector", choices=["model", "oracle"], default="model")
+    p.add_argument("--noise-px", type=float, default=1.0, help="oracle keypoint noise")
+    p.add_argument("--perturb-deg", type=float, default=0.0)
+    p.add_argument("--perturb-mm", type=float, default=0.0)
+    p.add_argument("--threshold-px", type=float, default=8.0, help="view rejection threshold")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="")
+    p.set_defaults(func=cmd_eval_reconstruction)

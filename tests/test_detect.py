@@ -1,0 +1,339 @@
+"""The pose detector: decode, letterbox mapping, batching and bad input.
+
+Two kinds of model: tiny ONNX graphs written here byte by byte (the runtime
+venv has no ``onnx`` package) whose output is a fixed, known prediction, so the
+decode is checked exactly; and the shipped model ``models/easyvis-pose.onnx``
+(skipped when absent; ``EASYVIS_TEST_MODEL=path`` points the tests at another
+export, e.g. a checkpoint during training).
+"""
+from __future__ import annotations
+
+import os
+import struct
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from appliance.detect import Detection, Detector, Letterbox, nms, rect_input
+from appliance.errors import ModelError
+
+REPO = Path(__file__).resolve().parents[1]
+SHIPPED = REPO / "models" / "easyvis-pose.onnx"
+DATASET = REPO / "runs" / "dataset"
+
+
+# -- a minimal ONNX writer (protobuf by hand): enough for Constant-output test models --------------
+def _varint(n: int) -> bytes:
+    n &= (1 << 64) - 1
+    out = bytearray()
+    while True:
+        b, n = n & 0x7F, n >> 7
+        out.append(b | (0x80 if n else 0))
+        if not n:
+            return bytes(out)
+
+
+def _f(field: int, value) -> bytes:
+    if isinstance(value, int):
+        return _varint(field << 3) + _varint(value)
+    value = value.encode() if isinstance(value, str) else value
+    return _varint(field << 3 | 2) + _varint(len(value)) + value
+
+
+def _tensor(name: str, arr: np.ndarray) -> bytes:
+    dtype = {np.float32: 1, np.int64: 7}[arr.dtype.type]
+    return b"".join(_f(1, int(d)) for d in arr.shape) + _f(2, dtype) + _f(8, name) + _f(9, arr.tobytes())
+
+
+def _value_info(name: str, dims) -> bytes:
+    shape = b"".join(_f(1, _f(1, d) if isinstance(d, int) else _f(2, d)) for d in dims)
+    return _f(1, name) + _f(2, _f(1, _f(1, 1) + _f(2, shape)))
+
+
+def _node(op: str, inputs, outputs, **attrs) -> bytes:
+    """A node; an int attribute as INT, a list as INTS."""
+    a = b"".join(_f(5, _f(1, k) + (_f(3, v) + _f(20, 2) if isinstance(v, int)
+                                   else b"".join(_f(8, i) for i in v) + _f(20, 7))) for k, v in attrs.items())
+    return b"".join(_f(1, i) for i in inputs) + b"".join(_f(2, o) for o in outputs) + _f(4, op) + a
+
+
+def fixed_output_model(path: Path, pred: np.ndarray, meta: dict[str, str],
+                       input_dims=("batch", 3, "height", "width")) -> Path:
+    """An ONNX model whose output0 is ``pred`` (1, C, A) repeated over the batch, with metadata ``meta``."""
+    c, a = pred.shape[1:]
+    graph = (_f(1, _node("ReduceMean", ["images"], ["m"], axes=[1, 2, 3], keepdims=0))
+             + _f(1, _node("Reshape", ["m", "shape"], ["m3"]))
+             + _f(1, _node("Mul", ["m3", "zero"], ["z"]))
+             + _f(1, _node("Add", ["z", "pred"], ["output0"]))
+             + _f(2, "fixed")
+             + _f(5, _tensor("shape", np.array([-1, 1, 1], np.int64)))
+             + _f(5, _tensor("zero", np.zeros((), np.float32)))
+             + _f(5, _tensor("pred", pred.astype(np.float32)))
+             + _f(11, _value_info("images", input_dims))
+             + _f(12, _value_info("output0", (input_dims[0], c, a))))
+    model = (_f(1, 8) + _f(2, "tests") + _f(7, graph) + _f(8, _f(1, "") + _f(2, 17))
+             + b"".join(_f(14, _f(1, k) + _f(2, v)) for k, v in meta.items()))
+    path.write_bytes(model)
+    return path
+
+
+POSE_META = {"task": "pose", "kpt_shape": "[4, 3]", "names": "{0: 'grasper', 1: 'bean'}",
+             "imgsz": "[256, 320]", "stride": "32", "batch": "1"}
+
+
+def _anchor(box, scores, kpts):
+    return np.concatenate([box, scores, np.asarray(kpts, float).ravel()])
+
+
+# Input pixels of a 256x320 input; a 640x480 frame sits at scale 0.5 with 8 px of padding on top.
+ANCHORS = np.stack([
+    _anchor([160, 128, 100, 80], [0.9, 0.1], [[150, 120, .9], [170, 120, .8], [160, 140, .7], [160, 100, .6]]),
+    _anchor([162, 130, 100, 80], [0.8, 0.1], [[0, 0, .1]] * 4),                 # a duplicate: NMS drops it
+    _anchor([60, 60, 10, 10], [0.05, 0.7], [[60, 60, .9]] * 4),                  # a bean
+    _anchor([160, 128, 100, 80], [0.1, 0.6], [[160, 128, .5]] * 4),             # a bean on the grasper: kept
+    _anchor([250, 200, 30, 30], [0.2, 0.3], [[250, 200, .5]] * 4),              # below the threshold
+    _anchor([300, 4, 20, 10], [0.5, 0.0], [[300, 2, .5]] * 4),                  # reaches into the padding
+], 1)[None]
+
+
+@pytest.fixture(scope="module")
+def fixed(tmp_path_factory) -> Path:
+    return fixed_output_model(tmp_path_factory.mktemp("m") / "fixed.onnx", ANCHORS, POSE_META)
+
+
+def _img_px(x, y):
+    return 2.0 * x, 2.0 * (y - 8)
+
+
+def test_rect_input_and_letterbox_match_ultralytics_rounding():
+    assert rect_input((480, 640), (320, 320), 32) == (256, 320)
+    assert rect_input((480, 640), (256, 320), 32) == (256, 320)
+    assert rect_input((720, 1280), (320, 320), 32) == (192, 320)
+    lb = Letterbox.fit((480, 640), (256, 320))
+    assert (lb.nh, lb.nw, lb.top, lb.left) == (240, 320, 8, 0)
+    lb = Letterbox.fit((720, 1280), (256, 320))
+    assert (lb.nh, lb.nw, lb.top, lb.left) == (180, 320, 38, 0)
+
+
+def test_nms_drops_overlaps_above_threshold_only():
+    boxes = np.array([[0, 0, 10, 10], [1, 0, 11, 10], [20, 20, 30, 30], [5, 0, 15, 10]], float)
+    keep = nms(boxes, np.array([0.9, 0.8, 0.7, 0.6]), 0.6, 100)
+    assert keep.tolist() == [0, 2, 3]          # IoU(0, 3) = 1/3 stays
+    assert nms(boxes, np.array([0.9, 0.8, 0.7, 0.6]), 0.6, 1).tolist() == [0]
+    assert nms(np.zeros((0, 4)), np.zeros(0), 0.5, 10).size == 0
+
+
+def test_decode_known_prediction_in_image_pixels(fixed):
+    det = Detector(fixed, conf_threshold=0.35, iou_threshold=0.6)
+    assert det.input_hw == (256, 320) and det.provider == "CPUExecutionProvider"
+    frame = np.zeros((480, 640, 3), np.uint8)
+    (dets,) = det.detect([frame])
+    assert [(d.cls, round(d.score, 3)) for d in dets] == [(0, 0.9), (1, 0.7), (1, 0.6), (0, 0.5)]
+    g = dets[0]
+    x0, y0 = _img_px(110, 88)
+    x1, y1 = _img_px(210, 168)
+    np.testing.assert_allclose(g.box, [x0, y0, x1, y1], atol=1e-4)
+    np.testing.assert_allclose(g.keypoints, [_img_px(150, 120), _img_px(170, 120), _img_px(160, 140),
+                                             _img_px(160, 100)], atol=1e-4)
+    np.testing.assert_allclose(g.kpt_conf, [0.9, 0.8, 0.7, 0.6], atol=1e-6)
+    assert g.box.shape == (4,) and g.keypoints.shape == (4, 2) and g.kpt_conf.shape == (4,)
+    with pytest.raises(ValueError):
+        g.box[0] = 1                           # read-only
+    edge = dets[3]                             # clipped at the top edge of the image
+    assert edge.box[1] == 0 and edge.keypoints[0, 1] == 0
+
+
+def test_views_batch_and_none(fixed):
+    det = Detector(fixed)
+    frame = np.full((480, 640, 3), 40, np.uint8)
+    out = det.detect([None, frame, None, frame])
+    assert len(out) == 4 and out[0] == [] and out[2] == []
+    assert len(out[1]) == len(out[3]) == 4
+    assert det.detect([None, None]) == [[], []]
+    assert det.detect([]) == []
+
+
+def test_batch_is_not_allocated_per_frame(fixed):
+    det = Detector(fixed)
+    frames = [np.full((480, 640, 3), i * 20, np.uint8) for i in range(5)]
+    det.detect(frames)
+    batch = det._batch
+    for _ in range(3):
+        det.detect(frames)
+        det.detect(frames[:3])
+    assert det._batch is batch and batch.shape == (5, 3, 256, 320)
+    # The letterbox wrote the views where Ultralytics would: grey 114 padding, RGB/255 inside.
+    np.testing.assert_allclose(batch[2, :, :8], 114 / 255, atol=1e-6)
+    np.testing.assert_allclose(batch[2, :, 8:248], 40 / 255, atol=1e-6)
+
+
+def test_other_frame_size_maps_back(fixed):
+    det = Detector(fixed)
+    (dets,) = det.detect([np.zeros((720, 1280, 3), np.uint8)])
+    # 1280x720 -> 320x180 at top 38: image = (input - (0, 38)) * 4
+    np.testing.assert_allclose(dets[0].box, [110 * 4, (88 - 38) * 4, 210 * 4, (168 - 38) * 4], atol=1e-3)
+
+
+@pytest.mark.parametrize("frame, reason", [
+    (np.zeros((480, 640, 3), np.float32), "dtype float32"),
+    (np.zeros((480, 640), np.uint8), "shape (480, 640)"),
+    (np.zeros((480, 640, 4), np.uint8), "shape (480, 640, 4)"),
+    (np.zeros((0, 640, 3), np.uint8), "shape (0, 640, 3)"),
+    ("not a frame", "not an array"),
+])
+def test_bad_frame_gives_empty_result_not_an_exception(fixed, frame, reason, caplog):
+    det = Detector(fixed)
+    good = np.zeros((480, 640, 3), np.uint8)
+    out = det.detect([good, frame, good])
+    assert out[1] == [] and len(out[0]) == len(out[2]) == 4
+    assert any(reason in r for r in det.rejected)
+    assert any(reason in rec.getMessage() for rec in caplog.records)
+
+
+def test_non_contiguous_frame_is_fine(fixed):
+    det = Detector(fixed)
+    big = np.zeros((480, 1280, 3), np.uint8)
+    (dets,) = det.detect([big[:, ::2]])
+    assert len(dets) == 4
+
+
+def test_fixed_batch_model_runs_in_chunks(tmp_path):
+    m = fixed_output_model(tmp_path / "b1.onnx", ANCHORS, POSE_META, input_dims=(1, 3, 256, 320))
+    det = Detector(m)
+    out = det.detect([np.zeros((480, 640, 3), np.uint8)] * 3)
+    assert [len(v) for v in out] == [4, 4, 4]
+
+
+def test_missing_model_file(tmp_path):
+    with pytest.raises(ModelError, match=r"nope\.onnx: model file not found"):
+        Detector(tmp_path / "nope.onnx")
+
+
+def test_corrupt_model_file(tmp_path, fixed):
+    bad = tmp_path / "corrupt.onnx"
+    bad.write_bytes(os.urandom(3000))
+    with pytest.raises(ModelError, match=r"corrupt\.onnx: not a readable ONNX model"):
+        Detector(bad)
+    trunc = tmp_path / "truncated.onnx"
+    trunc.write_bytes(fixed.read_bytes()[:200])
+    with pytest.raises(ModelError, match="truncated.onnx"):
+        Detector(trunc)
+
+
+def test_wrong_keypoint_count(tmp_path):
+    pred = np.zeros((1, 4 + 2 + 17 * 3, 6), np.float32)
+    m = fixed_output_model(tmp_path / "coco17.onnx", pred, {**POSE_META, "kpt_shape": "[17, 3]"})
+    with pytest.raises(ModelError, match=r"coco17\.onnx: model has kpt_shape \[17, 3\].*needs \[4, 3\]"):
+        Detector(m)
+
+
+def test_not_a_pose_model(tmp_path):
+    meta = {k: v for k, v in POSE_META.items() if k != "kpt_shape"}
+    m = fixed_output_model(tmp_path / "det.onnx", np.zeros((1, 6, 6)), {**meta, "task": "detect"})
+    with pytest.raises(ModelError, match=r"det\.onnx: not a pose model"):
+        Detector(m)
+
+
+def test_output_shape_disagrees_with_metadata(tmp_path):
+    m = fixed_output_model(tmp_path / "odd.onnx", np.zeros((1, 20, 6)), POSE_META)
+    with pytest.raises(ModelError, match=r"odd\.onnx: output output0 has shape .* expected \[B, 18, A\]"):
+        Detector(m)
+
+
+def test_other_class_names(tmp_path):
+    m = fixed_output_model(tmp_path / "names.onnx", ANCHORS, {**POSE_META, "names": "{0: 'bean', 1: 'grasper'}"})
+    with pytest.raises(ModelError, match="names.onnx: model classes"):
+        Detector(m)
+
+
+def test_providers_in_order_using_those_present(fixed):
+    det = Detector(fixed, providers=["TensorrtExecutionProvider", "CUDAExecutionProvider",
+                                     "CPUExecutionProvider"])
+    assert det.provider in ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
+    import onnxruntime as ort
+
+    if "CUDAExecutionProvider" not in ort.get_available_providers():
+        assert det.provider == "CPUExecutionProvider"
+    with pytest.raises(ModelError, match="unknown execution provider"):
+        Detector(fixed, providers=["OpenVINOExecutionProviderX"])
+
+
+def test_from_config(fixed):
+    from appliance.config import Detector as DetectorConfig
+
+    cfg = DetectorConfig(model="fixed.onnx", conf_threshold=0.65, threads=1)
+    det = Detector.from_config(cfg, lambda p: fixed.parent / p)
+    assert det.conf_threshold == 0.65 and det.path == fixed
+    assert [d.score for d in det.detect([np.zeros((480, 640, 3), np.uint8)])[0]] == [pytest.approx(0.9),
+                                                                                       pytest.approx(0.7)]
+
+
+# -- the real model ----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def real_model() -> Path:
+    path = Path(os.environ.get("EASYVIS_TEST_MODEL", SHIPPED))
+    if not path.is_file():
+        pytest.skip(f"no exported pose model at {path} (the lead ships models/easyvis-pose.onnx; "
+                    f"set EASYVIS_TEST_MODEL to test another export)")
+    return path
+
+
+@pytest.fixture(scope="module")
+def real(real_model) -> Detector:
+    return Detector(real_model, threads=2)
+
+
+def _dataset_frames(variant: str, n: int):
+    files = sorted((DATASET / "images" / variant).glob("*.jpg"))[:n]
+    if len(files) < n:
+        pytest.skip(f"dataset variant {variant} not at {DATASET}")
+    return files, [cv2.imread(str(f)) for f in files]
+
+
+def test_real_model_metadata(real):
+    assert real.info.kpt_shape == (4, 3) and real.names == {0: "grasper", 1: "bean"}
+    assert real.input_hw == (256, 320)
+    assert "CPUExecutionProvider" in real.session.get_providers()
+
+
+def test_real_model_finds_the_labelled_graspers(real):
+    from appliance.evaluate import box_iou, read_labels
+
+    files, frames = _dataset_frames("S1", 10)
+    found = total = 0
+    for i in range(0, 10, 5):
+        for f, im, dets in zip(files[i:i + 5], frames[i:i + 5], real.detect(frames[i:i + 5])):
+            gt = read_labels(DATASET / "labels" / "S1" / (f.stem + ".txt"), im.shape[:2])
+            gboxes = gt.box[gt.cls == 0]
+            pboxes = np.array([d.box for d in dets if d.cls == 0]).reshape(-1, 4)
+            total += len(gboxes)
+            found += int((box_iou(gboxes, pboxes) > 0.5).any(1).sum()) if len(pboxes) else 0
+            for d in dets:
+                assert isinstance(d, Detection) and 0 <= d.box[0] <= d.box[2] <= 640
+                assert 0 <= d.box[1] <= d.box[3] <= 480 and d.score > real.conf_threshold
+    assert total and found >= 0.8 * total, f"found {found} of {total} labelled graspers"
+
+
+def test_real_model_black_frame_is_empty(real):
+    assert real.detect([np.zeros((480, 640, 3), np.uint8)] * 5) == [[]] * 5
+
+
+def test_real_model_batch_equals_single_views(real):
+    _, frames = _dataset_frames("S4", 3)
+    batched = real.detect([frames[0], None, frames[1], frames[2]])
+    single = [real.detect([f])[0] for f in frames]
+    assert batched[1] == []
+    for a, b in zip([batched[0], batched[2], batched[3]], single):
+        assert len(a) == len(b)
+        for x, y in zip(a, b):
+            assert x.cls == y.cls
+            np.testing.assert_allclose(x.box, y.box, atol=0.05)
+            np.testing.assert_allclose(x.keypoints, y.keypoints, atol=0.05)
+
+
+def test_real_model_bad_frames_never_raise(real):
+    out = real.detect([np.zeros((480, 640, 3), np.float64), np.zeros((480, 640), np.uint8), None,
+                       np.full((480, 640, 3), 255, np.uint8)])
+    assert out[:3] == [[], [], []] and isinstance(out[3], list)
