@@ -81,6 +81,19 @@ def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int
         runs["ours_spinning"] = Detector(model, threads=threads, conf_threshold=conf, iou_threshold=iou,
                                          spin=True).detect
         runs["ours_per_view"] = lambda frames: [det.detect([f])[0] for f in frames]
+        # Not one call: two 1-thread sessions on halves of the views, in parallel (a candidate for later).
+        from concurrent.futures import ThreadPoolExecutor
+
+        halves = [Detector(model, threads=1, conf_threshold=conf, iou_threshold=iou) for _ in range(2)]
+        pool = ThreadPoolExecutor(1)
+        cut = (len(ims) + 1) // 2
+
+        def split(frames):
+            first = pool.submit(halves[0].detect, frames[:cut])
+            rest = halves[1].detect(frames[cut:])
+            return first.result() + rest
+
+        runs["two_sessions"] = split
     for fn in runs.values():
         for _ in range(warmup):
             fn(ims)
@@ -119,7 +132,7 @@ def report(r: dict) -> str:
     lines = [f"detector bench: {r['views']} views of {r['frame'][1]}x{r['frame'][0]} -> input "
              f"{r['input'][0]}x{r['input'][1]}, {r['provider']}, {r['threads']} threads, "
              f"{r['cpu_count']} CPUs, load {r['load_avg_1m_before']:.1f}", f"{'':<14}{'median':>9}{'p99':>9}{'CPU':>9}  ms per frame set (CPU: process time, all threads)"]
-    for name in ("ours", "stock", "ours_square", "ours_per_view", "ours_spinning"):
+    for name in ("ours", "stock", "ours_square", "ours_per_view", "ours_spinning", "two_sessions"):
         v = r.get(name)
         if isinstance(v, dict):
             lines.append(f"{name:<14}{v['median_ms']:9.1f}{v['p99_ms']:9.1f}{v['cpu_median_ms']:9.1f}")

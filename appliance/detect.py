@@ -13,10 +13,12 @@ centred, grey 114 padding, BGR -> RGB, /255) into one preallocated
 not a padded square). The two jaw tips are symmetric: the detector keeps the
 model's slot order and does not try to order them; the reconstruction does.
 
-Bad input never raises out of ``detect``: a frame that is not ``(H, W, 3)``
-uint8 yields an empty list for that view, a warning in the log (once per view
-and reason) and a count in ``Detector.rejected``. Only the constructor raises,
-with a ModelError naming the file and what is wrong.
+Bad frames never raise: a frame that is not ``(H, W, 3)`` uint8 (any size)
+yields an empty list for that view, a warning in the log (once per view and
+reason) and a count in ``Detector.rejected``; the other views are detected as
+usual. A ModelError naming the file and what is wrong comes from the
+constructor (missing, corrupt or incompatible model) or from a failed inference
+(e.g. a GPU out of memory), never a bare onnxruntime exception.
 """
 from __future__ import annotations
 
@@ -240,7 +242,14 @@ class Detector:
         self.iou_threshold = float(iou_threshold)
         self.max_det = int(max_det)
         providers = list(providers)
-        self.session = _make_session(self.path, providers, int(threads), spin)
+        import onnxruntime as ort
+
+        # TensorRT builds its engine for a range of input shapes, known only after the metadata is
+        # read: read it with a CPU session first.
+        trt = "TensorrtExecutionProvider" in providers and \
+            "TensorrtExecutionProvider" in ort.get_available_providers()
+        self.session = _make_session(self.path, ["CPUExecutionProvider"] if trt else providers,
+                                     int(threads), spin)
         self.info = info = read_model_info(self.session, self.path)
         if info.kpt_shape != tuple(kpt_shape):
             raise ModelError(f"{self.path}: model has kpt_shape {list(info.kpt_shape)}, the appliance needs "
@@ -253,8 +262,7 @@ class Detector:
         elif not info.dynamic and tuple(input_hw) != info.imgsz:
             raise ModelError(f"{self.path}: model has a fixed input {info.imgsz}, not {tuple(input_hw)}")
         self.input_hw = tuple(int(x) for x in input_hw)
-        if "TensorrtExecutionProvider" in self.session.get_providers():
-            # TensorRT builds its engine for a shape range: now that the input is known, say which.
+        if trt:
             self.session = _make_session(self.path, providers, int(threads), spin,
                                          trt_shape=(info.input_name, max_views, self.input_hw))
         self.provider = self.session.get_providers()[0]
@@ -340,7 +348,10 @@ class Detector:
             return out
         self._ensure_batch(len(present))
         boxes = [self._fill(slot, images[v]) for slot, v in enumerate(present)]
-        raw = self._infer(len(present))
+        try:
+            raw = self._infer(len(present))
+        except Exception as exc:  # onnxruntime's own error types (e.g. a GPU out of memory)
+            raise ModelError(f"{self.path}: inference on {self.provider} failed: {exc}") from exc
         for slot, v in enumerate(present):
             out[v] = self._decode(raw[slot], boxes[slot])
         return out

@@ -35,6 +35,7 @@ from .schema import ControlMessage, FrameMeta, StatsMessage
 
 QUEUE_MAX = 2000          # samples waiting for the main thread; beyond this watch drops (and says so)
 REPLY_TIMEOUT_S = 2.0
+ALIVE_WAIT_S = 1.0
 _LOOPBACK = ("127.", "localhost", "[::1]", "::1")
 
 
@@ -179,8 +180,15 @@ def watch(endpoints: list[str], prefix: str, box: str, *, duration: float | None
     stats: dict[str, KeyStats] = {}
     try:
         token = session.liveliness().declare_token(f"{base}/display/{session.zid()}")
-        alive = any(r.ok is not None for r in session.liveliness().get(f"{base}/alive",
-                                                                       timeout=REPLY_TIMEOUT_S))
+        # A subscriber with history rather than a liveliness get: just after connecting, a get
+        # can come back empty; the subscriber also reports the daemon leaving and coming back.
+        alive_q: queue.Queue = queue.Queue()
+        alive_sub = session.liveliness().declare_subscriber(
+            f"{base}/alive", lambda s: alive_q.put(s.kind == zenoh.SampleKind.PUT), history=True)
+        try:
+            alive = alive_q.get(timeout=ALIVE_WAIT_S)
+        except queue.Empty:
+            alive = False
         print(f"connected to {', '.join(endpoints)}: {base} is "
               f"{'alive' if alive else 'NOT alive (no ' + base + '/alive token)'}", file=out)
         if control is not None:
@@ -188,7 +196,8 @@ def watch(endpoints: list[str], prefix: str, box: str, *, duration: float | None
         if status:
             _ask_status(session, base, out)
         if stream:
-            stats = _stream(session, base, endpoints, duration, save, out)
+            stats = _stream(session, base, endpoints, duration, save, alive_q, out)
+        alive_sub.undeclare()
         token.undeclare()
     finally:
         session.close()
@@ -211,19 +220,22 @@ def _send_control(session: zenoh.Session, base: str, msg: ControlMessage, out: T
 
 
 def _ask_status(session: zenoh.Session, base: str, out: TextIO) -> None:
-    for reply in session.get(f"{base}/status", timeout=REPLY_TIMEOUT_S):
-        if reply.ok is not None:
-            body = json.loads(reply.ok.payload.to_bytes())
-            print(f"status of {base}:\n{json.dumps(body, indent=2)}", file=out)
-        else:
-            print(f"status of {base}: error: {reply.err.payload.to_string()}", file=out)
-        return
+    t_end = time.monotonic() + REPLY_TIMEOUT_S
+    while (left := t_end - time.monotonic()) > 0:
+        for reply in session.get(f"{base}/status", timeout=left):
+            if reply.ok is not None:
+                body = json.loads(reply.ok.payload.to_bytes())
+                print(f"status of {base}:\n{json.dumps(body, indent=2)}", file=out)
+            else:
+                print(f"status of {base}: error: {reply.err.payload.to_string()}", file=out)
+            return
+        time.sleep(0.05)          # no queryable known yet (e.g. just connected): ask again
     raise ConfigError(f"--status: no answer from {base}/status within {REPLY_TIMEOUT_S:.0f} s: is "
                       f"`appliance run` running for box {base.rsplit('/', 1)[1]!r}?")
 
 
 def _stream(session: zenoh.Session, base: str, endpoints: list[str], duration: float | None,
-            save: Path | None, out: TextIO) -> dict[str, KeyStats]:
+            save: Path | None, alive_q: queue.Queue, out: TextIO) -> dict[str, KeyStats]:
     q: queue.Queue = queue.Queue(maxsize=QUEUE_MAX)
     overflow = [0]
 
@@ -255,6 +267,9 @@ def _stream(session: zenoh.Session, base: str, endpoints: list[str], duration: f
             else:
                 _handle(stats.setdefault(key, KeyStats()), key, rx_ns, payload, attachment, save)
             if time.monotonic() >= next_tick:
+                while not alive_q.empty():
+                    print(f"{base}: daemon {'is back' if alive_q.get() else 'went away (alive token gone)'}",
+                          file=out)
                 _tick(stats, time.monotonic() - start, clock_ok, overflow[0], out)
                 next_tick += 1.0
     except KeyboardInterrupt:

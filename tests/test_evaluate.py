@@ -223,3 +223,18 @@ def test_map_equals_pycocotools(seed):
             assert ours[kind]["per_class"][c]["map50_95"] == pytest.approx(m, abs=1e-9)
     assert 0.2 < ours["pose"]["map50_95"] < 0.95                  # a case that is not trivially 0 or 1
     assert len(THRESHOLDS) == 10
+
+
+def test_register_eval_and_bench_commands():
+    import argparse
+
+    from appliance import bench_detect, evaluate
+
+    p = argparse.ArgumentParser(prog="appliance")
+    sub = p.add_subparsers(dest="command", required=True)
+    evaluate.register(sub)
+    bench_detect.register(sub)
+    a = p.parse_args(["eval", "detector", "--data", "runs/dataset", "--model", "m.onnx", "--out", "e.json"])
+    assert a.func is evaluate.cmd_eval_detector and a.model == "m.onnx" and a.variants == ["S1", "S2", "S3", "S4"]
+    a = p.parse_args(["bench", "detector", "--sets", "30"])
+    assert a.func is bench_detect.cmd_bench_detector and a.sets == 30

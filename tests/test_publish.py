@@ -199,7 +199,9 @@ def test_liveliness_token_visible_and_gone_on_close(zcfg, connect):
     sub = client.liveliness().declare_subscriber(f"{BASE}/alive", lambda s: events.append(s.kind),
                                                  history=True)
     assert wait_until(lambda: zenoh.SampleKind.PUT in events)
-    assert [r.ok for r in client.liveliness().get(f"{BASE}/alive", timeout=2) if r.ok is not None]
+    # a get too (retried: just after connecting, a liveliness get can come back empty)
+    assert wait_until(lambda: any(r.ok is not None
+                                  for r in client.liveliness().get(f"{BASE}/alive", timeout=1)))
     pub.close()
     assert wait_until(lambda: zenoh.SampleKind.DELETE in events)
     pub.close()                                                  # idempotent

@@ -50,7 +50,8 @@ def pick_spread(candidates: np.ndarray, n: int) -> np.ndarray:
 
 def calibrate_intrinsics(uv: np.ndarray, object_points: np.ndarray, size: tuple[int, int],
                          name: str = "camera", min_corners: int = 6, max_views: int = 50,
-                         outlier_factor: float = 3.0, min_outlier_px: float = 1.0) -> Intrinsics:
+                         outlier_factor: float = 3.0, min_outlier_px: float = 1.0,
+                         flags: int | None = None) -> Intrinsics:
     """Intrinsics of one camera.
 
     uv: (F, M, 2) distorted pixels of the M board corners per view, NaN = unseen;
@@ -67,7 +68,8 @@ def calibrate_intrinsics(uv: np.ndarray, object_points: np.ndarray, size: tuple[
             f"views or pass --intrinsics with a known calibration")
     views = pick_spread(cand, max_views)
     # Few views cannot pin k3 down; it then only soaks up noise at the image edge.
-    flags = cv2.CALIB_FIX_K3 if len(views) < 12 else 0
+    if flags is None:
+        flags = cv2.CALIB_FIX_K3 if len(views) < 12 else 0
     for _ in range(3):
         obj = [object_points[np.isfinite(uv[f, :, 0])].astype(np.float32) for f in views]
         img = [uv[f][np.isfinite(uv[f, :, 0])].astype(np.float32) for f in views]

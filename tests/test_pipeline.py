@@ -1,0 +1,86 @@
+"""The loop on the fake array with the oracle detector: it keeps its rate and says
+what happened when views stop, detections vanish or a display sends nonsense."""
+import socket
+
+import numpy as np
+import pytest
+
+from appliance.config import parse_config
+from appliance.pipeline import Pipeline
+from appliance.runtime import render_clip
+from appliance.schema import ControlMessage
+
+
+def _port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return parse_config({"detector": {"type": "oracle"},
+                         "source": {"fake": {"clip_frames": 20, "fps": 20}},
+                         "zenoh": {"listen": [f"tcp/127.0.0.1:{_port()}"]},
+                         "pipeline": {"warmup_frames": 2}})
+
+
+@pytest.fixture(scope="module")
+def clip(cfg):
+    return render_clip(cfg)
+
+
+def test_frames_flow_and_poses_match_truth(cfg, clip):
+    p = Pipeline(cfg, clip=clip)
+    seen = []
+    p.publisher = type("Capture", (), {"publish_pose": lambda self, m: seen.append(m) or True,
+                                       "publish_view": lambda self, *a: True})()
+    p.run(duration_s=3.0)
+    s = p.status()
+    assert s.frames_processed >= 30
+    assert s.frames_in >= s.frames_processed
+    assert s.stages["detect"].median_ms == s.stages["detect"].median_ms  # measured, not NaN
+    # the published wrist is where the simulator put it (oracle, exact rig; One-Euro lag aside)
+    errs = []
+    for m in seen:
+        truth = clip.truths[m.seq % len(clip.truths)]
+        for t in m.tools:
+            if t.keypoints_mm[2] is not None and not t.held:
+                errs.append(np.linalg.norm(np.array(t.keypoints_mm[2]) - truth.keypoints_3d[0, 2]))
+    assert len(errs) > 20
+    assert np.median(errs) < 3.0
+    assert p.errors == []
+
+
+def test_a_view_that_stops_is_reported_and_the_loop_goes_on(cfg, clip):
+    p = Pipeline(cfg, clip=clip)
+    p.source.stalled = {"left2", "left4"}
+    p.run(duration_s=2.0)
+    s = p.status()
+    assert s.frames_processed >= 20
+    assert s.views_missing["left2"] >= 20 and s.views_missing["left4"] >= 20
+    assert s.views_missing["left0"] == 0
+
+
+def test_no_detections_and_one_view_only(cfg, clip):
+    p = Pipeline(cfg, clip=clip)
+    p.source.stalled = {"left1", "left2", "left3", "left4"}  # only one view: nothing to triangulate
+    p.run(duration_s=1.5)
+    s = p.status()
+    assert s.frames_processed >= 10
+    assert p.errors == []
+
+
+def test_control_moves_a_viewpoint(cfg, clip):
+    p = Pipeline(cfg, clip=clip)
+    import threading
+
+    t = threading.Thread(target=p.run, kwargs={"duration_s": 2.0})
+    t.start()
+    p.first_done.wait(5)
+    p.on_control(ControlMessage(name="top", eye=(0, 0, 150), target=(0, 0, 0), fov_deg=70))
+    p.on_control(ControlMessage(name="side", eye=(100, -150, 90), target=(0, 0, 0), fov_deg=50))
+    t.join()
+    names = [vp.name for vp in p.novel.viewpoints]
+    assert names == ["side", "top"]
+    assert p.novel.viewpoints[0].eye == (100, -150, 90)
