@@ -30,6 +30,7 @@ from .errors import ApplianceError
 VARIANTS = ("S1", "S2", "S3", "S4")
 THRESHOLDS = np.linspace(0.5, 0.95, 10)
 RECALL_POINTS = np.linspace(0.0, 1.0, 101)
+GRASPER = 0
 JAWS = (0, 1)
 WRIST = 2
 
@@ -232,6 +233,7 @@ def score(preds: Sequence[Objects], truths: Sequence[Objects], sigmas, nc: int, 
                      for key in ("precision", "recall", "map50", "map50_95")}
         out[kind]["per_class"] = rows
     out["median_px"] = {k: (float(np.median(v)) if v else float("nan")) for k, v in errors.items()}
+    out["p90_px"] = {k: (float(np.percentile(v, 90)) if v else float("nan")) for k, v in errors.items()}
     out["n_px"] = {k: len(v) for k, v in errors.items()}
     return out
 
@@ -241,7 +243,7 @@ def _pixel_errors(pk: np.ndarray, gk: np.ndarray, c: int, errors: dict) -> None:
     for p, g in zip(pk, gk):
         vis = g[:, 2] > 0
         d = np.linalg.norm(p - g[:, :2], axis=1)
-        if c == 0:
+        if c == GRASPER:
             a, b = JAWS
             swapped = np.linalg.norm(p[[b, a]] - g[[a, b], :2], axis=1)
             direct, cross = d[[a, b]], swapped
@@ -342,6 +344,9 @@ def cmd_eval_detector(args) -> int:
                       conf_threshold=cfg.detector.conf_threshold, limit=args.limit,
                       symmetric_jaws=not args.ordered_jaws)
     result["provider"] = det.provider
+    import hashlib
+
+    result["model_sha256"] = hashlib.sha256(model.read_bytes()).hexdigest()
     text = table(result, det.names)
     Path(args.out).write_text(json.dumps(_plain(result), indent=1, allow_nan=False) + "\n")
     print(text)

@@ -136,7 +136,7 @@ def open_session(cfg: Zenoh) -> zenoh.Session:
 def _zmsg(exc: Exception) -> str:
     """A ZError's message without the Rust source location."""
     text = str(exc).strip()
-    return text.split(" at /", 1)[0] if " at /" in text else text
+    return text.split(" at /", 1)[0].strip() if " at /" in text else text
 
 
 def check_key_part(value: str, what: str) -> str:

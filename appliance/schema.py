@@ -7,6 +7,7 @@ Key space per box (``<p>`` = zenoh.prefix, default "easyvis"; ``<box>`` = box na
   <p>/<box>/status        queryable: StatsMessage JSON on request
   <p>/<box>/control       ControlMessage JSON from a display (moves a viewpoint)
   <p>/<box>/alive         liveliness token while the daemon runs
+  <p>/<box>/display/<id>  liveliness token of each display (appliance watch), counted by doctor
 """
 from __future__ import annotations
 

@@ -3,7 +3,9 @@
 It opens its own client session to the daemon's endpoint (or the OR network's
 router), declares a display token (``<p>/<box>/display/<id>``, counted by the
 daemon), subscribes to ``<p>/<box>/**`` and prints once a second, per key: the
-rate, the latency, the payload size and the gaps in ``seq``.
+rate, the latency, the payload size and the gaps in ``seq`` (frame sets that did
+not arrive: skipped by the daemon when it runs over budget, or dropped on the
+way because this display was slow; the daemon's stats line tells which).
 
 Latency: ``cap->rx`` is this process's CLOCK_MONOTONIC at receipt minus the
 sample's ``capture_ns``; ``pub->rx`` the same from ``publish_ns`` (the Zenoh
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import json
 import queue
+import re
 import statistics
 import sys
 import time
@@ -37,6 +40,7 @@ QUEUE_MAX = 2000          # samples waiting for the main thread; beyond this wat
 REPLY_TIMEOUT_S = 2.0
 ALIVE_WAIT_S = 1.0
 _LOOPBACK = ("127.", "localhost", "[::1]", "::1")
+_SAFE_NAME = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,63}$")
 
 
 def register(sub) -> None:
@@ -67,10 +71,11 @@ def cmd_watch(args) -> int:
     endpoints = args.connect or daemon_endpoints(cfg.zenoh)
     control = parse_control(args.control) if args.control else None
     only_once = (args.status or control is not None) and args.duration is None
-    return watch(endpoints, cfg.zenoh.prefix, args.box or cfg.box,
-                 duration=0.0 if only_once else args.duration,
-                 save=Path(args.save) if args.save else None,
-                 control=control, status=args.status, stream=not only_once)
+    watch(endpoints, cfg.zenoh.prefix, args.box or cfg.box,
+          duration=0.0 if only_once else args.duration,
+          save=Path(args.save) if args.save else None,
+          control=control, status=args.status, stream=not only_once)
+    return 0
 
 
 def daemon_endpoints(cfg: Zenoh) -> list[str]:
@@ -298,10 +303,14 @@ def _handle(ks: KeyStats, key: str, rx_ns: int, payload: zenoh.ZBytes, attachmen
         except ValidationError:
             ks.note = "not a StatsMessage"
     elif save is not None and "/view/" in key and meta is not None:
+        view = key.rsplit("/", 1)[1]
+        if not _SAFE_NAME.match(view):           # it becomes a folder name: no "..", no hidden files
+            ks.note = "view name not usable as a folder"
+            return
         if data[:2] != b"\xff\xd8" or data[-2:] != b"\xff\xd9":
             ks.note = "not a complete JPEG"
             return
-        folder = save / meta.view
+        folder = save / view
         folder.mkdir(parents=True, exist_ok=True)
         (folder / f"{meta.seq:08d}.jpg").write_bytes(data)
 

@@ -205,10 +205,13 @@ def test_liveliness_token_visible_and_gone_on_close(zcfg, connect):
     pub.close()
     assert wait_until(lambda: zenoh.SampleKind.DELETE in events)
     pub.close()                                                  # idempotent
+    assert pub.publish_pose(pose(1)) is False                    # after close: counted, not raised
+    assert pub.publish_view("side", b"", frame_meta(1)) is False
+    assert pub.counts["put_errors"] == 2 and pub.displays() == 0
     sub.undeclare()
 
 
-def test_bad_control_is_counted_good_one_arrives(zcfg, connect):
+def test_bad_control_is_counted_good_one_arrives(zcfg, connect, caplog):
     received: list[ControlMessage] = []
     with Publisher(zcfg, BOX, on_control=received.append) as pub:
         ctl = connect(zcfg).declare_publisher(f"{BASE}/control")
@@ -221,6 +224,8 @@ def test_bad_control_is_counted_good_one_arrives(zcfg, connect):
         assert wait_until(lambda: received)
         assert received == [good]
         assert pub.counts["controls_bad"] == 3 and pub.counts["controls"] == 1
+        bad = [r.getMessage() for r in caplog.records if "bad control" in r.getMessage()]
+        assert len(bad) == 3 and "zoom" in bad[1] and "name" in bad[2]
 
     def raising(msg):
         raise RuntimeError("renderer busy")
@@ -249,12 +254,17 @@ def test_displays_counts_subscribers(zcfg, connect):
 
 
 def test_stalled_subscriber_does_not_slow_publish(zcfg, connect, capsys):
-    sleep_s, n = 0.2, 300
+    # 3000 x 21 kB = 64 MB: more than loopback's socket buffers (they grow to 32 MB here) and
+    # Zenoh's queues hold, so the publisher's queue is full for the second half of the run.
+    sleep_s, n = 0.2, 3000
     received = []
+    stall = threading.Event()
+    stall.set()
 
     def stalled(sample):
         received.append(1)
-        time.sleep(sleep_s)
+        if stall.is_set():
+            time.sleep(sleep_s)
 
     jpeg = jpeg_640x480()
     with Publisher(zcfg, BOX) as pub:
@@ -270,16 +280,30 @@ def test_stalled_subscriber_does_not_slow_publish(zcfg, connect, capsys):
         t = time.perf_counter()
         pub.publish_pose(pose(n))                                 # a pose still goes out at once
         pose_s = time.perf_counter() - t
+        full = statistics.median(times[-1000:])                   # the queue is full by then
         times.sort()
         with capsys.disabled():
             print(f"\n  stalled subscriber ({sleep_s * 1e3:.0f} ms a sample): {n} publish_view of "
                   f"{len(jpeg)} B in {total * 1e3:.1f} ms (median {statistics.median(times) * 1e3:.3f} ms, "
+                  f"last 1000 {full * 1e3:.3f} ms, "
                   f"p99 {times[int(0.99 * n)] * 1e3:.2f} ms, max {times[-1] * 1e3:.2f} ms), "
-                  f"pose {pose_s * 1e3:.2f} ms; subscriber got {len(received)} so far "
+                  f"pose {pose_s * 1e3:.2f} ms; the subscriber got {len(received)} meanwhile "
                   f"(its total sleep would be {n * sleep_s:.0f} s)")
+        assert len(received) < 10                                # it really was stalled
+        stall.clear()                                            # let it drain what got through
+        seen = [-1]
+
+        def drained() -> bool:
+            done, seen[0] = seen[0] == len(received), len(received)
+            return done
+        while not drained():
+            time.sleep(0.2)
+        with capsys.disabled():
+            print(f"  after the stall ended it received {len(received)} of {n + 1}: "
+                  f"{n + 1 - len(received)} dropped at the publisher")
         assert total < 1.5, "publishing waited for a stalled subscriber"
-        assert pose_s < 0.1
-        assert len(received) < n / 2                             # it really was stalled
+        assert statistics.median(times) < 1e-3 and pose_s < 0.1
+        assert len(received) < n, "nothing was dropped: the subscriber was not stalled long enough"
         sub.undeclare()
 
 

@@ -30,12 +30,13 @@ class Calibration:
 
 def calibrate(obs: Observations, detector: BoardDetector, given: Rig | None = None,
               reference: str | None = None, origin_sync: int | None = None,
-              refine_intrinsics: bool | None = None) -> Calibration:
+              refine_intrinsics: bool = False) -> Calibration:
     """The rig from board observations.
 
     given: a rig whose cameras' intrinsics (K, dist) are used as they are; None =
-    calibrate them here. refine_intrinsics: also adjust them in the bundle
-    adjustment (default: only when calibrated here). reference: the camera whose
+    calibrate them here. refine_intrinsics: also adjust all 9 of each camera in the
+    bundle adjustment (off by default: on a hand-held recording with unsynchronised
+    cameras it fits the motion between exposures, see the tests). reference: the camera whose
     board view sets the world frame (default the first); origin_sync: the frame
     set whose board lies on the floor (default the reference camera's first good view).
     """
@@ -60,9 +61,8 @@ def calibrate(obs: Observations, detector: BoardDetector, given: Rig | None = No
         intr = [calibrate_intrinsics(obs.uv[v], detector.object_points, obs.sizes[v], n)
                 for v, n in enumerate(names)]
         K, dist = [i.K for i in intr], [i.dist for i in intr]
-    refine = intr is not None if refine_intrinsics is None else refine_intrinsics
     ext = calibrate_extrinsics(obs, K, dist, detector.object_points, reference=ref,
-                               origin_sync=origin_sync, refine_intrinsics=refine)
+                               origin_sync=origin_sync, refine_intrinsics=refine_intrinsics)
     ext.warnings[:0] = warnings
     report = make_report(obs, ext, detector.board.square_mm, detector.board.corners_shape, intr)
     return Calibration(ext.rig, report, ext, intr)

@@ -29,9 +29,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     c.add_argument("--out", default="rig.toml", help="rig TOML to write (default rig.toml)")
     c.add_argument("--intrinsics", help="rig TOML whose K and distortion are used as given "
                                         "(ours, caliscope's config.toml, anipose)")
-    c.add_argument("--refine-intrinsics", action=argparse.BooleanOptionalAction, default=None,
-                   help="adjust intrinsics in the bundle adjustment too "
-                        "(default: only when calibrated here)")
+    c.add_argument("--refine-intrinsics", action="store_true",
+                   help="adjust intrinsics in the bundle adjustment too (for synchronised "
+                        "cameras and a board held still; motion between exposures is fitted otherwise)")
     c.add_argument("--reference", help="camera whose board view sets the world frame (default the first)")
     c.add_argument("--origin-sync", type=int, help="frame set (sync index) with the board on the floor "
                                                   "(default: the reference camera's first good view)")

@@ -167,11 +167,13 @@ def one_blas_thread():
 
 def bundle_adjust(T_cam: np.ndarray, T_board: np.ndarray, intr: np.ndarray, uv: np.ndarray,
                   mask: np.ndarray, object_points: np.ndarray, root: int,
-                  refine_intrinsics: bool = False, f_scale_px: float = 1.0, max_nfev: int = 50):
+                  refine_intrinsics: bool | np.ndarray = False, f_scale_px: float = 1.0,
+                  max_nfev: int = 50):
     """Refine all poses by least squares on the reprojection error (soft_l1 loss).
 
     T_cam: (V, 4, 4) T_camera_root; T_board: (F, 4, 4) T_root_board; intr: (V, 9)
     fx fy cx cy k1 k2 p1 p2 k3; uv: (V, F, M, 2); mask: (V, F, M) observations used.
+    refine_intrinsics: True (all 9), False, or a (9,) bool mask of those to adjust.
     The root camera stays at identity (it fixes the gauge). Returns T_cam, T_board,
     intr, residuals (V, F, M) px. The Jacobian is analytic (cv2.composeRT and
     cv2.projectPoints give the derivatives), sparse: a corner depends on its
@@ -180,20 +182,23 @@ def bundle_adjust(T_cam: np.ndarray, T_board: np.ndarray, intr: np.ndarray, uv: 
     V, F = mask.shape[:2]
     pairs = [(v, f, np.flatnonzero(mask[v, f])) for v in range(V) for f in range(F) if mask[v, f].any()]
     slot = {v: k for k, v in enumerate(c for c in range(V) if c != root)}
+    free = np.flatnonzero(np.broadcast_to(np.asarray(refine_intrinsics, bool), (N_INTR,)))
+    nf = len(free)
     nc, nb = 6 * len(slot), 6 * F
-    n_par = nc + nb + (N_INTR * V if refine_intrinsics else 0)
+    n_par = nc + nb + nf * V
 
     def pack(T):
         return np.concatenate([cv2.Rodrigues(T[:3, :3])[0].ravel(), T[:3, 3]])
 
     x0 = np.concatenate([*(pack(T_cam[v]) for v in slot), *(pack(T) for T in T_board),
-                         intr.ravel() if refine_intrinsics else []])
+                         intr[:, free].ravel()])
 
     def unpack(x):
         cp = np.zeros((V, 6))
         for v, k in slot.items():
             cp[v] = x[6 * k:6 * k + 6]
-        it = x[nc + nb:].reshape(V, N_INTR) if refine_intrinsics else intr
+        it = intr.copy()
+        it[:, free] = x[nc + nb:].reshape(V, nf)
         return cp, x[nc:nc + nb].reshape(F, 6), it
 
     # the Jacobian's pattern is fixed: per pair, 2n rows x (board 6 | camera 6 | intrinsics 9) columns
@@ -203,8 +208,7 @@ def bundle_adjust(T_cam: np.ndarray, T_board: np.ndarray, intr: np.ndarray, uv: 
         c = [nc + 6 * f + np.arange(6)]
         if v in slot:
             c.append(6 * slot[v] + np.arange(6))
-        if refine_intrinsics:
-            c.append(nc + nb + N_INTR * v + np.arange(N_INTR))
+        c.append(nc + nb + nf * v + np.arange(nf))
         c = np.concatenate(c)
         r = start + np.arange(2 * len(ms))
         rows.append(np.repeat(r, len(c)))
@@ -227,8 +231,7 @@ def bundle_adjust(T_cam: np.ndarray, T_board: np.ndarray, intr: np.ndarray, uv: 
                 b = [jr @ dr1 + jt @ er1, jr @ dt1 + jt @ et1]
                 if v in slot:
                     b += [jr @ dr2 + jt @ er2, jr @ dt2 + jt @ et2]
-                if refine_intrinsics:
-                    b.append(jac[:, 6:6 + N_INTR])
+                b.append(jac[:, 6 + free])
                 blocks.append(np.hstack(b).ravel())
         res = np.concatenate(pts) - target
         return res, (np.concatenate(blocks) if with_jac else None)
@@ -284,7 +287,7 @@ def calibrate_extrinsics(obs: Observations, K: list, dist: list, object_points: 
             T_board[f] = np.linalg.inv(T_cam[v]) @ P[v, f]
     # a board seen by one camera only says nothing about the poses (only about intrinsics)
     views = have.sum(0)
-    keep = np.flatnonzero((views >= (1 if refine_intrinsics else 2)) | (np.arange(F) == f0))
+    keep = np.flatnonzero((views >= (1 if np.any(refine_intrinsics) else 2)) | (np.arange(F) == f0))
     mask = obs.seen[:, keep] & have[:, keep, None]
     intr = np.stack([np.concatenate([[k[0, 0], k[1, 1], k[0, 2], k[1, 2]], d[:5]])
                      for k, d in zip(np.asarray(K, float), np.asarray(dist, float))])

@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 
 from ..errors import CalibrationError
+from .observations import coverage
 
 MIN_VIEWS = 4
 
@@ -49,7 +50,7 @@ def pick_spread(candidates: np.ndarray, n: int) -> np.ndarray:
 
 
 def calibrate_intrinsics(uv: np.ndarray, object_points: np.ndarray, size: tuple[int, int],
-                         name: str = "camera", min_corners: int = 6, max_views: int = 50,
+                         name: str = "camera", min_corners: int = 6, max_views: int = 100,
                          outlier_factor: float = 3.0, min_outlier_px: float = 1.0,
                          flags: int | None = None) -> Intrinsics:
     """Intrinsics of one camera.
@@ -58,6 +59,8 @@ def calibrate_intrinsics(uv: np.ndarray, object_points: np.ndarray, size: tuple[
     object_points: (M, 3) board frame, mm; size: (width, height) px.
     Views whose RMS error exceeds max(outlier_factor x median, min_outlier_px)
     are dropped and the camera calibrated again (blur, a misdetected corner).
+    flags: cv2.CALIB_* (default: square pixels; k3 only with 12+ views covering
+    half the image or more).
     """
     F = uv.shape[0]
     cand = np.flatnonzero(usable_views(uv, object_points, min_corners))
@@ -69,13 +72,19 @@ def calibrate_intrinsics(uv: np.ndarray, object_points: np.ndarray, size: tuple[
     views = pick_spread(cand, max_views)
     # Few views cannot pin k3 down; it then only soaks up noise at the image edge.
     if flags is None:
-        flags = cv2.CALIB_FIX_K3 if len(views) < 12 else 0
+        # Square pixels (true of the USB cameras we use) remove a focal/aspect trade-off that
+        # board views in the image centre cannot settle; on the caliscope recording
+        # (corners on 15-29% of the image) fixing it halved the worst camera-centre error.
+        # k3 acts only near the image edge: without corners there it just absorbs noise.
+        flags = cv2.CALIB_FIX_ASPECT_RATIO
+        if len(views) < 12 or (coverage(uv[views], size) > 0).mean() < 0.5:
+            flags |= cv2.CALIB_FIX_K3
     for _ in range(3):
         obj = [object_points[np.isfinite(uv[f, :, 0])].astype(np.float32) for f in views]
         img = [uv[f][np.isfinite(uv[f, :, 0])].astype(np.float32) for f in views]
         try:
             rms, K, dist, _, _, _, _, per_view = cv2.calibrateCameraExtended(
-                obj, img, tuple(size), None, None, flags=flags)
+                obj, img, tuple(size), np.eye(3), None, flags=flags)   # eye: fx/fy = 1
         except cv2.error as exc:
             raise CalibrationError(f"camera {name}: OpenCV calibration failed on {len(views)} "
                                    f"views ({exc.err}); record more varied board views") from None

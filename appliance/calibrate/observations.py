@@ -11,6 +11,7 @@ from .board import BoardDetector
 
 # A camera whose markers show up in fewer frames than this saw stray blobs, not the board.
 STRAY_MARKER_FRACTION = 0.1
+GRID = (8, 6)      # image cells across, down, for coverage
 WRONG_BOARD_HINT = "check columns/rows/dictionary/legacy_pattern of the board definition against the print"
 
 
@@ -114,3 +115,15 @@ def check(obs: Observations, board_desc: str = "the board") -> list[str]:
     if problems:
         raise CalibrationError("board not found:\n  " + "\n  ".join(problems))
     return warnings
+
+
+def coverage(uv: np.ndarray, size: tuple[int, int], grid: tuple[int, int] = GRID) -> np.ndarray:
+    """(rows, cols) corner counts per image cell. uv: (F, M, 2) px, NaN = unseen."""
+    p = uv.reshape(-1, 2)
+    p = p[np.isfinite(p[:, 0])]
+    w, h = size
+    ix = np.clip((p[:, 0] / max(w, 1) * grid[0]).astype(int), 0, grid[0] - 1)
+    iy = np.clip((p[:, 1] / max(h, 1) * grid[1]).astype(int), 0, grid[1] - 1)
+    out = np.zeros((grid[1], grid[0]), int)
+    np.add.at(out, (iy, ix), 1)
+    return out

@@ -15,9 +15,8 @@ import numpy as np
 from ..rig import Rig
 from .extrinsics import Extrinsics
 from .intrinsics import Intrinsics
-from .observations import Observations
+from .observations import GRID, Observations, coverage
 
-GRID = (8, 6)      # coverage cells across, down
 
 
 @dataclass(frozen=True)
@@ -76,18 +75,6 @@ class Report:
         lines.append(f"world frame: the board of frame set {self.origin_sync} (origin at its corner, z up)")
         lines += [f"warning: {w}" for w in self.warnings]
         return "\n".join(lines)
-
-
-def coverage(uv: np.ndarray, size: tuple[int, int], grid: tuple[int, int] = GRID) -> np.ndarray:
-    """(rows, cols) corner counts per image cell. uv: (F, M, 2) px, NaN = unseen."""
-    p = uv.reshape(-1, 2)
-    p = p[np.isfinite(p[:, 0])]
-    w, h = size
-    ix = np.clip((p[:, 0] / max(w, 1) * grid[0]).astype(int), 0, grid[0] - 1)
-    iy = np.clip((p[:, 1] / max(h, 1) * grid[1]).astype(int), 0, grid[1] - 1)
-    out = np.zeros((grid[1], grid[0]), int)
-    np.add.at(out, (iy, ix), 1)
-    return out
 
 
 def board_edges(n_across: int, n_down: int) -> np.ndarray:

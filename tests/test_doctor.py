@@ -1,0 +1,238 @@
+"""appliance doctor: against the fake array, an empty sysfs tree, a stalled array, a drifted rig, a recording.
+
+Every config is a temp TOML with a 10-frame clip (rendered once, then cached),
+an oracle or a missing model, and Zenoh on a free loopback port.
+"""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+from pathlib import Path
+
+import pytest
+
+from appliance import doctor
+from appliance.cli import main
+from appliance.config import load_config
+from appliance.doctor import FAIL, PASS, SKIP, WARN, diagnose, exit_code
+
+FRAMES = "10"
+CAMERA_LINES = ("cameras", "frames", "exposure", "sync")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def write_config(tmp_path: Path, extra: str = "", detector: str = 'type = "oracle"',
+                 zenoh: str | None = None, name: str = "box.toml") -> Path:
+    zenoh = zenoh or f'listen = ["tcp/127.0.0.1:{free_port()}"]'
+    path = tmp_path / name
+    path.write_text(f"[source.fake]\nclip_frames = 10\n\n[detector]\n{detector}\n\n"
+                    f"[zenoh]\n{zenoh}\n\n{extra}\n")
+    return path
+
+
+def run_json(path: Path, capsys) -> tuple[int, dict[str, dict]]:
+    rc = main(["doctor", "--config", str(path), "--frames", FRAMES, "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert isinstance(out, list) and all(set(c) == {"check", "status", "detail", "fix", "data"} for c in out)
+    return rc, {c["check"]: c for c in out}
+
+
+def by_name(checks) -> dict:
+    return {c.name: c for c in checks}
+
+
+@pytest.fixture(autouse=True)
+def _state_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv("STATE_DIRECTORY", str(tmp_path / "state"))
+    monkeypatch.setattr(doctor, "DISPLAY_WAIT_S", 0.3)
+
+
+@pytest.fixture
+def display():
+    """A display on its own port (a peer declaring its liveliness token), for the doctor to connect to."""
+    from appliance.config.models import Zenoh
+    from appliance.publish import open_session
+
+    port = free_port()
+    session = open_session(Zenoh(listen=[f"tcp/127.0.0.1:{port}"]))
+    token = session.liveliness().declare_token("easyvis/box0/display/test-display")
+    yield port
+    token.undeclare()
+    session.close()
+
+
+def test_default_fake_config_passes_camera_egl_zenoh_lines_and_fails_a_missing_model(tmp_path, capsys):
+    # the default detector (onnx), its model file absent: the BPE check falls back to the oracle
+    missing = tmp_path / "missing.onnx"
+    path = write_config(tmp_path, detector=f'type = "onnx"\nmodel = "{missing}"')
+    t0 = time.monotonic()
+    rc, checks = run_json(path, capsys)
+    assert time.monotonic() - t0 < 15
+    for name in (*CAMERA_LINES, "calibration", "calibration.age", "egl", "zenoh", "disk"):
+        assert checks[name]["status"] == PASS, checks[name]
+    assert checks["cameras"]["detail"].startswith("5 simulated cameras (fake trocar array): left0,")
+    assert checks["frames"]["data"]["fps"]["left0"] == pytest.approx(30.0, rel=0.05)
+    assert checks["model"]["status"] == FAIL
+    assert checks["model"]["detail"] == (f"{missing}: model file not found; set detector.model in the config "
+                                         f"or export one with `appliance train --export {missing}`")
+    assert checks["model"]["fix"].startswith("set detector.model to an exported YOLOv8-Pose ONNX")
+    assert checks["model.speed"]["status"] == SKIP
+    bpe = checks["calibration.bpe"]
+    assert bpe["status"] == PASS and bpe["data"]["bpe_px"] < 0.5
+    assert "(oracle: the simulator's ground truth, as the model did not load)" in bpe["detail"]
+    assert checks["zenoh.displays"] == {"check": "zenoh.displays", "status": WARN, "detail": "no display subscribed",
+                                        "fix": "start `appliance watch --connect <this box>` on the display PC, "
+                                               "or check the network", "data": {"displays": 0}}
+    assert rc == 2
+
+
+def test_all_pass_exits_0_and_a_display_is_counted(tmp_path, capsys, display):
+    zenoh = f'listen = ["tcp/127.0.0.1:{free_port()}"]\nconnect = ["tcp/127.0.0.1:{display}"]'
+    rc, checks = run_json(write_config(tmp_path, zenoh=zenoh), capsys)
+    assert {c["status"] for c in checks.values()} <= {PASS, SKIP}, checks
+    assert checks["zenoh.displays"]["detail"] == "1 display(s) subscribed"
+    assert checks["model"]["detail"] == "detector.type = oracle: the simulator's ground truth, no model"
+    assert rc == 0
+
+
+def test_a_warning_exits_1_and_the_table_shows_the_fix(tmp_path, capsys):
+    rc = main(["doctor", "--config", str(write_config(tmp_path)), "--frames", FRAMES])
+    out = capsys.readouterr().out
+    assert rc == 1
+    lines = out.splitlines()
+    assert lines[0].split() == ["CHECK", "STATUS", "DETAIL"]
+    i = next(n for n, line in enumerate(lines) if line.startswith("zenoh.displays"))
+    assert lines[i].split()[1] == "WARN"
+    assert lines[i + 1].strip().startswith("fix: start `appliance watch")
+    assert lines[-1].startswith("doctor: ") and lines[-1].endswith("works, with warnings")
+
+
+def test_old_calibration_warns(tmp_path, capsys):
+    from appliance.rig import save_rig
+    from appliance.sim.rigs import sim_rig
+
+    rig = tmp_path / "rig.toml"
+    save_rig(sim_rig(["left"]), rig)
+    old = time.time() - 120 * 86400
+    os.utime(rig, (old, old))
+    cfg = load_config(write_config(tmp_path, extra=f'[calibration]\nfile = "{rig}"\nmax_age_days = 90'))
+    checks = by_name(diagnose(cfg, frames=10))
+    age = checks["calibration.age"]
+    assert (age.status, age.detail) == (WARN, "calibrated 120 days ago (file date), more than "
+                                              "calibration.max_age_days = 90")
+    assert checks["calibration"].status == PASS and checks["calibration.bpe"].status == PASS
+
+
+def test_no_cameras(tmp_path, capsys):
+    (tmp_path / "sys").mkdir()
+    extra = (f'[source]\ntype = "v4l2"\n\n[source.v4l2]\nsysfs_root = "{tmp_path / "sys"}"\n\n'
+             f'[[source.v4l2.cameras]]\nname = "cam0"\nserial = "EV0-CAM0"\n')
+    rc, checks = run_json(write_config(tmp_path, extra=extra, detector='type = "onnx"'), capsys)
+    cams = checks["cameras"]
+    assert (cams["status"], cams["detail"]) == (FAIL, "no cameras found")
+    assert cams["fix"].startswith("check the USB cable and the udev rules")
+    for name in ("frames", "exposure", "sync"):
+        assert (checks[name]["status"], checks[name]["detail"]) == (SKIP, "no cameras")
+    assert checks["calibration.bpe"]["status"] == SKIP
+    assert rc == 2
+
+
+def test_cameras_but_no_frames(tmp_path):
+    from appliance.runtime import build_source
+
+    cfg = load_config(write_config(tmp_path))
+    source, clip = build_source(cfg)
+    source.stalled = set(source.cameras)        # every camera on, none delivering
+    t0 = time.monotonic()
+    checks = by_name(diagnose(cfg, frames=10, source=source, clip=clip))
+    assert time.monotonic() - t0 < 8
+    assert checks["cameras"].status == PASS
+    frames = checks["frames"]
+    assert frames.status == FAIL
+    assert frames.detail == "cameras found but no frames within 1.5 s"
+    assert frames.fix.startswith("check exposure/trigger/bandwidth")
+    for name in ("exposure", "sync"):
+        assert checks[name].status == SKIP
+    assert (checks["calibration.bpe"].status, checks["calibration.bpe"].detail) == (SKIP, "no frames")
+    assert exit_code(list(checks.values())) == 2
+
+
+def test_one_dead_camera_is_named(tmp_path):
+    from appliance.runtime import build_source
+
+    cfg = load_config(write_config(tmp_path))
+    source, clip = build_source(cfg)
+    source.stalled = {"left3"}
+    frames = by_name(diagnose(cfg, frames=10, source=source, clip=clip))["frames"]
+    assert (frames.status, frames.detail) == (FAIL, "no frames from left3 in 10 frame sets (the other "
+                                                    "cameras deliver)")
+
+
+def test_frames_but_bad_calibration(tmp_path):
+    from appliance.rig import save_rig
+    from appliance.sim.rigs import perturb, sim_rig
+
+    rig = tmp_path / "drifted.toml"
+    save_rig(perturb(sim_rig(["left"]), 2.0, 5.0), rig)
+    cfg = load_config(write_config(tmp_path, extra=f'[calibration]\nfile = "{rig}"'))
+    checks = by_name(diagnose(cfg, frames=10))
+    for name in CAMERA_LINES:
+        assert checks[name].status == PASS, checks[name]
+    assert checks["calibration"].status == PASS            # right cameras and sizes: the poses are off
+    bpe = checks["calibration.bpe"]
+    assert bpe.status == FAIL
+    assert bpe.detail.startswith("drifted rig: ")
+    assert bpe.data["bpe_px"] > doctor.BPE_FAIL_PX
+    assert bpe.fix == "recalibrate with `appliance calibrate` (a camera moved since calibration)"
+
+
+def test_calibration_of_other_cameras_fails_on_the_calibration_line(tmp_path):
+    from appliance.rig import save_rig
+    from appliance.sim.rigs import sim_rig
+
+    rig = tmp_path / "right.toml"
+    save_rig(sim_rig(["right"]), rig)
+    cfg = load_config(write_config(tmp_path, extra=f'[calibration]\nfile = "{rig}"'))
+    checks = by_name(diagnose(cfg, frames=10))
+    assert all(checks[n].status == PASS for n in CAMERA_LINES)
+    cal = checks["calibration"]
+    assert cal.status == FAIL
+    assert cal.detail == (f"{rig} has cameras ['right0', 'right1', 'right2', 'right3', 'right4'], the source "
+                          f"has ['left0', 'left1', 'left2', 'left3', 'left4']")
+    assert checks["calibration.bpe"].status == SKIP
+
+
+def test_recorded_session(tmp_path, capsys):
+    from appliance.record_cli import record
+
+    path = write_config(tmp_path)
+    cfg = load_config(path)
+    rec = record(cfg, path, tmp_path / "session", frames=12)
+    rc, checks = run_json(rec.replay_config, capsys)
+    assert checks["cameras"]["status"] == PASS
+    assert checks["cameras"]["detail"].startswith(f"5 cameras in recording {tmp_path / 'session'} (easyvis, "
+                                                  f"12 frame sets)")
+    for name in ("frames", "exposure", "sync", "calibration", "egl", "zenoh"):
+        assert checks[name]["status"] == PASS, checks[name]
+    assert checks["calibration"]["detail"].startswith(f"{tmp_path / 'session' / 'calibration.toml'}: 5 cameras match")
+    if checks["model"]["status"] == FAIL:
+        # a replay has no simulator truth: without a model there is no live BPE, and the doctor says so
+        assert checks["calibration.bpe"]["detail"] == "no detector: the model did not load"
+        assert rc == 2
+
+
+def test_a_recording_that_is_not_there(tmp_path, capsys):
+    extra = f'[source]\ntype = "replay"\n\n[source.replay]\npath = "{tmp_path / "nothing"}"\n'
+    rc, checks = run_json(write_config(tmp_path, extra=extra), capsys)
+    cams = checks["cameras"]
+    assert cams["status"] == FAIL
+    assert cams["detail"].startswith(f"{tmp_path / 'nothing'}: not a recorded session")
+    assert checks["frames"]["status"] == SKIP
+    assert rc == 2
