@@ -7,6 +7,8 @@ import os
 import sys
 from pathlib import Path
 
+from drivers.source import SourceError
+
 from .errors import ApplianceError
 
 
@@ -142,6 +144,9 @@ def main(argv: list[str] | None = None) -> int:
     except ApplianceError as exc:
         print(f"appliance: error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except SourceError as exc:  # drivers/ has its own exception; same treatment
+        print(f"appliance: error: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         return 130
 

@@ -50,6 +50,10 @@ class Check:
     fix: str = ""
     data: dict = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        # driver errors list one camera a line; a report line stays one line
+        self.detail = "; ".join(p.strip() for p in self.detail.splitlines() if p.strip())
+
     def as_dict(self) -> dict:
         return {"check": self.name, "status": self.status, "detail": self.detail, "fix": self.fix,
                 "data": self.data}
@@ -168,18 +172,21 @@ def _v4l2_slots(cfg: ApplianceConfig) -> list[Check]:
 
 
 def _usb_array(array, needed: bool) -> Check:
+    """The array's own USB device (VID:PID, serial): the hardware trigger talks to it."""
     from drivers.source import SourceError
-    from drivers.usb import find_array
 
-    usb_id = f"{array.vid:04x}:{array.pid:04x}"
+    name, usb_id = f"usb.{array.name}", f"{array.vid:04x}:{array.pid:04x}"
+    fix = ("check the array's USB cable and its vid / pid / serial in the config (the hardware trigger "
+           "needs it)" if needed else "needed only for the hardware trigger; check the cable")
     try:
+        from drivers.usb import find_array
+
         _, info = find_array(usb_id, array.serial)
+    except ImportError as exc:
+        return Check(name, FAIL if needed else WARN, f"pyusb is not installed ({exc})", "pip install pyusb")
     except SourceError as exc:
-        return Check(f"usb {array.name}", FAIL if needed else WARN, str(exc),
-                     "check the array's USB cable (the hardware trigger needs it)" if needed
-                     else "needed only for the hardware trigger; check the cable")
-    return Check(f"usb {array.name}", PASS, f"trocar array {usb_id} at port {info.port}, "
-                 f"serial {info.serial or '(unreadable)'}")
+        return Check(name, FAIL if needed else WARN, str(exc), fix)
+    return Check(name, PASS, f"trocar array {usb_id} at port {info.port}, serial {info.serial or '(unreadable)'}")
 
 
 # ---------------------------------------------------------------- frames
@@ -569,15 +576,20 @@ def _zenoh(cfg: ApplianceConfig) -> list[Check]:
 
 def _zenoh_running(cfg: ApplianceConfig, error: str) -> list[Check]:
     """The listen port is taken: if it is the appliance itself, ask it through a client session."""
+    import zenoh
+
     from .config.models import Zenoh
-    from .publish import open_session
+    from .publish import zenoh_config
 
     z = cfg.zenoh
     base = f"{z.prefix}/{cfg.box}"
     connect = [ep.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]") for ep in z.listen]
     try:
-        s = open_session(Zenoh(mode="client", listen=[], connect=connect, prefix=z.prefix))
-    except ApplianceError:
+        conf = zenoh_config(Zenoh(mode="client", listen=[], connect=connect, prefix=z.prefix))
+        # something that is not Zenoh would hold the handshake for the default 10 s
+        conf.insert_json5("transport/unicast/open_timeout", "1000")
+        s = zenoh.open(conf)
+    except (ApplianceError, zenoh.ZError):
         s = None
     if s is not None:
         try:
@@ -641,8 +653,11 @@ def diagnose(cfg: ApplianceConfig, frames: int = 30, source=None, clip=None) -> 
         checks, source = [_crashed("cameras", exc)], None
     cap = _guard("frames", _capture, source, frames) if source is not None else None
     if isinstance(cap, Capture):
-        checks += [_guard("frames", _frames, cap), _guard("exposure", _exposure, cap),
-                   _guard("sync", _sync, cap, cfg)]
+        checks.append(_guard("frames", _frames, cap))
+        if cap.stamps:
+            checks += [_guard("exposure", _exposure, cap), _guard("sync", _sync, cap, cfg)]
+        else:
+            checks += [Check("exposure", SKIP, "no frames"), Check("sync", SKIP, "no frames")]
     else:
         checks += [cap] if isinstance(cap, Check) else []
         cap = None

@@ -236,3 +236,72 @@ def test_a_recording_that_is_not_there(tmp_path, capsys):
     assert cams["detail"].startswith(f"{tmp_path / 'nothing'}: not a recorded session")
     assert checks["frames"]["status"] == SKIP
     assert rc == 2
+
+
+def add_sysfs_camera(root: Path, node: int, port: str, serial: str) -> None:
+    """One UVC camera as the kernel lays it out (USB device, interface, capture node); no /dev node."""
+    usb = root / "devices/pci0000:00/0000:00:14.0/usb1/1-2" / port
+    iface = usb / f"{port}:1.0"
+    vdir = iface / "video4linux" / f"video{node}"
+    vdir.mkdir(parents=True)
+    for name, text in (("idVendor", "0c45"), ("idProduct", "6366"), ("serial", serial)):
+        (usb / name).write_text(text + "\n")
+    (iface / "bInterfaceNumber").write_text("00\n")
+    (vdir / "name").write_text("USB 2.0 Camera\n")
+    (vdir / "index").write_text("0\n")
+    (vdir / "device").symlink_to(f"../../../{iface.name}")
+    cls = root / "class" / "video4linux"
+    cls.mkdir(parents=True, exist_ok=True)
+    (cls / f"video{node}").symlink_to(os.path.relpath(vdir, cls))
+
+
+def test_v4l2_cameras_mapped_but_not_streaming(tmp_path):
+    root = tmp_path / "sys"
+    add_sysfs_camera(root, 0, "1-2.1", "EV0-CAM0")
+    add_sysfs_camera(root, 2, "1-2.2", "EV0-CAM1")
+    extra = (f'[source]\ntype = "v4l2"\n\n[source.v4l2]\nsysfs_root = "{root}"\n\n'
+             '[[source.v4l2.cameras]]\nname = "cam0"\nserial = "EV0-CAM0"\n\n'
+             '[[source.v4l2.cameras]]\nname = "cam1"\nserial = "EV0-CAM1"\n')
+    checks = by_name(diagnose(load_config(write_config(tmp_path, extra=extra)), frames=5))
+    cams = checks["cameras"]
+    assert cams.status == PASS
+    assert cams.detail == ("2 cameras mapped: cam0=video0 (1-2.1, serial EV0-CAM0, 0c45:6366), "
+                           "cam1=video2 (1-2.2, serial EV0-CAM1, 0c45:6366)")
+    frames = checks["frames"]
+    assert frames.status == FAIL
+    assert frames.detail.startswith("cameras found but they do not stream: camera cam0: /dev/video0 does not "
+                                    "exist;")
+    assert "\n" not in frames.detail
+    assert (checks["calibration"].status, checks["calibration"].detail) == (
+        FAIL, "calibration.file is empty: the simulator's rig does not describe real cameras")
+
+
+def test_a_running_appliance_on_the_port_is_checked_through(tmp_path, display):
+    from appliance.config.models import Zenoh
+    from appliance.publish import Publisher
+
+    port = free_port()
+    running = Publisher(Zenoh(listen=[f"tcp/127.0.0.1:{port}"], connect=[f"tcp/127.0.0.1:{display}"]), "box0")
+    try:
+        cfg = load_config(write_config(tmp_path, zenoh=f'listen = ["tcp/127.0.0.1:{port}"]'))
+        checks = by_name(doctor._zenoh(cfg))
+    finally:
+        running.close()
+    assert (checks["zenoh"].status, checks["zenoh"].detail) == (
+        PASS, f"the running appliance (easyvis/box0) holds tcp/127.0.0.1:{port}; checked through it")
+    assert checks["zenoh.displays"].detail == "1 display(s) subscribed"
+
+
+def test_a_port_held_by_another_program_fails(tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        cfg = load_config(write_config(tmp_path, zenoh=f'listen = ["tcp/127.0.0.1:{port}"]'))
+        t0 = time.monotonic()
+        checks = by_name(doctor._zenoh(cfg))
+        assert time.monotonic() - t0 < 5
+    assert checks["zenoh"].status == FAIL
+    assert "Address already in use" in checks["zenoh"].detail
+    assert checks["zenoh"].fix.startswith("stop the program that listens there")
+    assert checks["zenoh.displays"].status == SKIP

@@ -11,6 +11,8 @@ from .board import BoardDetector
 
 # A camera whose markers show up in fewer frames than this saw stray blobs, not the board.
 STRAY_MARKER_FRACTION = 0.1
+# A foreign marker id in this fraction of a camera's frames is printed there, not misread.
+REPEATED_ID_FRACTION = 0.25
 GRID = (8, 6)      # image cells across, down, for coverage
 WRONG_BOARD_HINT = "check columns/rows/dictionary/legacy_pattern of the board definition against the print"
 
@@ -22,8 +24,9 @@ class Observations:
     names: (V,) cameras; sizes: (V,) (width, height) px; sync: (F,) frame-set indices;
     uv: (V, F, M, 2) distorted pixels of the M board corners, NaN = not seen.
     frames: (V,) frames each camera delivered; marker_frames: (V,) frames with
-    any marker; foreign_ids: (V,) marker ids found that are not on the board;
-    foreign_frames: (V,) frames with such ids (noise makes a few; many mean a wrong board).
+    any marker; foreign_ids: (V,) {marker id not on the board: frames it was found in}
+    (noise and oblique views misread a few ids now and then; an id found again and
+    again means the print has markers the definition does not).
     """
 
     names: tuple[str, ...]
@@ -32,8 +35,7 @@ class Observations:
     uv: np.ndarray
     frames: np.ndarray
     marker_frames: np.ndarray
-    foreign_ids: list[set[int]] = field(default_factory=list)
-    foreign_frames: np.ndarray | None = None
+    foreign_ids: list[dict[int, int]] = field(default_factory=list)
 
     @property
     def seen(self) -> np.ndarray:
@@ -47,7 +49,7 @@ class Observations:
     def subset(self, frames: np.ndarray) -> "Observations":
         """These frame sets only (an index or bool mask over F)."""
         return Observations(self.names, self.sizes, self.sync[frames], self.uv[:, frames],
-                            self.frames, self.marker_frames, self.foreign_ids, self.foreign_frames)
+                            self.frames, self.marker_frames, self.foreign_ids)
 
 
 def collect(sets: Iterable[tuple[int, list]], detector: BoardDetector, names: tuple[str, ...],
@@ -59,8 +61,8 @@ def collect(sets: Iterable[tuple[int, list]], detector: BoardDetector, names: tu
     """
     V, M = len(names), detector.n_corners
     sizes: list[tuple[int, int] | None] = [None] * V
-    frames, marker_frames, foreign_frames = np.zeros(V, int), np.zeros(V, int), np.zeros(V, int)
-    foreign: list[set[int]] = [set() for _ in range(V)]
+    frames, marker_frames = np.zeros(V, int), np.zeros(V, int)
+    foreign: list[dict[int, int]] = [{} for _ in range(V)]
     board_ids = set(detector.marker_ids.tolist())
     sync, uvs = [], []
     for index, images in sets:
@@ -73,9 +75,8 @@ def collect(sets: Iterable[tuple[int, list]], detector: BoardDetector, names: tu
             det = detector.detect(image)
             if len(det.marker_ids):
                 marker_frames[v] += 1
-                odd = set(det.marker_ids.tolist()) - board_ids if board_ids else set()
-                foreign[v] |= odd
-                foreign_frames[v] += bool(odd)
+                for i in set(det.marker_ids.tolist()) - board_ids if board_ids else ():
+                    foreign[v][i] = foreign[v].get(i, 0) + 1
             uv[v, det.ids] = det.uv
         if progress is not None:
             progress(index, np.isfinite(uv[..., 0]).sum(-1))
@@ -84,8 +85,7 @@ def collect(sets: Iterable[tuple[int, list]], detector: BoardDetector, names: tu
             uvs.append(uv)
     uv = np.stack(uvs, 1) if uvs else np.full((V, 0, M, 2), np.nan)
     sizes_out = [s or (0, 0) for s in sizes]
-    return Observations(tuple(names), sizes_out, np.asarray(sync, int), uv, frames, marker_frames,
-                        foreign, foreign_frames)
+    return Observations(tuple(names), sizes_out, np.asarray(sync, int), uv, frames, marker_frames, foreign)
 
 
 def check(obs: Observations, board_desc: str = "the board") -> list[str]:
@@ -95,8 +95,10 @@ def check(obs: Observations, board_desc: str = "the board") -> list[str]:
     counts = obs.counts() if obs.uv.shape[1] else np.zeros((len(obs.names), 0), int)
     for v, name in enumerate(obs.names):
         corners = int(counts[v].sum()) if counts.size else 0
-        foreign = sorted(obs.foreign_ids[v]) if obs.foreign_ids else []
+        counts_v = obs.foreign_ids[v] if obs.foreign_ids else {}
+        foreign = sorted(counts_v, key=lambda i: -counts_v[i])
         fids = ", ".join(map(str, foreign[:8])) + (" ..." if len(foreign) > 8 else "")
+        repeated = [i for i in foreign if counts_v[i] >= max(3, REPEATED_ID_FRACTION * obs.marker_frames[v])]
         if obs.frames[v] == 0:
             problems.append(f"camera {name}: no frames at all; check its video file")
         elif corners == 0 and obs.marker_frames[v] >= max(1, STRAY_MARKER_FRACTION * obs.frames[v]):
@@ -108,10 +110,10 @@ def check(obs: Observations, board_desc: str = "the board") -> list[str]:
             problems.append(f"camera {name}: never sees {board_desc} in {obs.frames[v]} frames; "
                             f"check that the board is in its view, lit and in focus, and the "
                             f"dictionary and inverted setting (white-on-black print: inverted = true)")
-        elif foreign and obs.foreign_frames is not None and \
-                obs.foreign_frames[v] >= STRAY_MARKER_FRACTION * max(obs.marker_frames[v], 1):
-            warnings.append(f"camera {name}: also found marker ids not on the board ({fids}); "
-                            f"another board in view, or {WRONG_BOARD_HINT}")
+        elif repeated:
+            warnings.append(f"camera {name}: keeps finding marker ids not on the board "
+                            f"({', '.join(map(str, repeated[:8]))}); another board in view, or "
+                            f"{WRONG_BOARD_HINT}")
     if problems:
         raise CalibrationError("board not found:\n  " + "\n  ".join(problems))
     return warnings

@@ -48,8 +48,9 @@ class Report:
         for c in self.cameras:
             if c.rms_px > max_rms_px:
                 out.append(f"camera {c.name}: reprojection error {c.rms_px:.2f} px > {max_rms_px} px "
-                           f"(blur, rolling shutter, a bent board or poor intrinsics)")
-            if c.coverage < min_coverage:
+                           f"(motion blur, cameras not exposing together while the board moves, "
+                           f"a bent board or poor intrinsics)")
+            if c.coverage < min_coverage and c.intrinsics_rms_px is not None:
                 out.append(f"camera {c.name}: corners cover only {100 * c.coverage:.0f}% of the image; "
                            f"move the board into its corners and edges too")
         scale = abs(self.edge_mean_mm / self.square_mm - 1) * 100 if self.edges else np.inf
