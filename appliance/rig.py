@@ -9,6 +9,8 @@ anipose's ``calibration.toml`` and caliscope's ``config.toml`` /
 """
 from __future__ import annotations
 
+import json
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -211,13 +213,20 @@ def save_rig(rig: Rig, path: str | Path, comment: str = "") -> None:
     lines += ['units = "mm"', ""]
     f = lambda v: ", ".join(f"{x:.10g}" for x in v)  # noqa: E731
     for c in rig.cameras:
-        lines += [f"[cameras.{c.name}]",
+        lines += [f"[cameras.{_toml_key(c.name)}]",
                   f"size = [{c.size[0]}, {c.size[1]}]",
                   "K = [" + ", ".join(f"[{f(r)}]" for r in c.K) + "]",
                   f"dist = [{f(c.dist)}]",
                   "R = [" + ", ".join(f"[{f(r)}]" for r in c.R) + "]",
                   f"t = [{f(c.t)}]", ""]
     Path(path).write_text("\n".join(lines))
+
+
+def _toml_key(name: str) -> str:
+    """A camera name as a TOML key: quoted when it is not a bare key (``array0/cam0``)."""
+    if re.fullmatch(r"[A-Za-z0-9_-]+", name):
+        return name
+    return json.dumps(name)   # a JSON string is a valid TOML basic string
 
 
 def load_rig(path: str | Path) -> Rig:

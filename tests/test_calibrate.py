@@ -39,7 +39,8 @@ def board_poses(board: Board, n: int, seed: int = 0) -> np.ndarray:
         if k == 0:
             R, c = rot([0, 0, 1], 20) @ face_up, np.array([-5.0, 10.0, 0.0])
         else:
-            R = rot([*rng.normal(size=2), 0], rng.uniform(0, 40)) @ rot([0, 0, 1], rng.uniform(-180, 180)) @ face_up
+            tilt = rot([*rng.normal(size=2), 0], rng.uniform(0, 40))
+            R = tilt @ rot([0, 0, 1], rng.uniform(-180, 180)) @ face_up
             c = np.array([-5 + rng.uniform(-25, 25), 10 + rng.uniform(-25, 25), rng.uniform(0, 40)])
         out[k, :3, :3], out[k, :3, 3] = R, c - R @ np.array([w / 2, h / 2, 0])
     return out
@@ -162,9 +163,9 @@ def test_recovers_the_sim_rig_with_given_or_refined_intrinsics(synth, rig5):
     assert given.intrinsics is None and given.report.cameras[0].intrinsics_rms_px is None
 
 
-def test_world_frame_is_the_floor_board(synth):
+def test_world_frame_is_the_floor_board(synth, rig5):
     det, poses, obs, _ = synth
-    result = calibrate(obs, det, given=None, origin_sync=0)
+    result = calibrate(obs, det, given=rig5, origin_sync=0)
     # the floor board's corners lie on z = 0 with x, y as the print (y negated: z is up)
     T = result.extrinsics.board_poses[0]
     X = det.object_points @ T[:3, :3].T + T[:3, 3]
@@ -231,3 +232,37 @@ def test_calibrate_command_on_videos(tmp_path, rig5):
     assert "board squares" in (tmp_path / "report.txt").read_text()
     with pytest.raises(CalibrationError, match="no videos"):
         open_source(tmp_path)
+
+
+def test_calibrate_command_on_a_recorded_session(tmp_path, rig5):
+    from drivers.record import SessionWriter
+    from drivers.source import CameraInfo, Frame
+    from drivers.sync import make_frameset
+
+    from appliance.rig import Camera, Rig, save_rig
+
+    names = [f"array0/cam{i}" for i in range(5)]
+    given = Rig(Camera(n, c.size, c.K, c.dist, c.R, c.t) for n, c in zip(names, rig5.cameras))
+    save_rig(given, tmp_path / "given.toml")
+    board = Board()
+    (tmp_path / "board.toml").write_text('columns = 5\nrows = 7\nsquare_mm = 12.0\nmarker_mm = 9.0\n')
+    session = tmp_path / "session"
+    infos = [CameraInfo(n, 640, 480, 10.0) for n in names]
+    with SessionWriter(session, infos) as w:
+        for k, images in frame_sets(rig5, board, board_poses(board, 12, seed=7)):
+            frames = [Frame(n, cv2.cvtColor(im, cv2.COLOR_GRAY2BGR), 10**9 + k * 10**8, k)
+                      for n, im in zip(names, images)]
+            w.write(make_frameset(k, names, frames))
+    src = open_source(session)
+    assert (src.kind, src.names) == ("session", tuple(names))
+    p = argparse.ArgumentParser()
+    register(p.add_subparsers(dest="command"))
+    out = tmp_path / "rig.toml"
+    args = p.parse_args(["calibrate", "--videos", str(session), "--board", str(tmp_path / "board.toml"),
+                         "--out", str(out), "--intrinsics", str(tmp_path / "given.toml"),
+                         "--reference", "array0/cam2", "--every", "2"])
+    assert args.func(args) == 0
+    rig = load_rig(out)
+    assert rig.names == names
+    for a, b in zip(rig.cameras, given.cameras):
+        np.testing.assert_allclose(a.K, b.K)

@@ -49,12 +49,14 @@ def calibrate(obs: Observations, detector: BoardDetector, given: Rig | None = No
         for v, n in enumerate(names):
             if n not in given.names:
                 raise CalibrationError(f"camera {n}: not in the given intrinsics (it has "
-                                       f"{given.names}); rename the video or calibrate without --intrinsics")
+                                       f"{given.names}); rename the video or calibrate "
+                                       f"without --intrinsics")
             c = given[n]
             if tuple(c.size) != tuple(obs.sizes[v]):
-                raise CalibrationError(f"camera {n}: the given intrinsics are for {c.size[0]}x{c.size[1]} "
-                                       f"but its video is {obs.sizes[v][0]}x{obs.sizes[v][1]}; "
-                                       f"record at the calibrated size or calibrate without --intrinsics")
+                w, h = obs.sizes[v]
+                raise CalibrationError(f"camera {n}: the given intrinsics are for "
+                                       f"{c.size[0]}x{c.size[1]} but its video is {w}x{h}; record at "
+                                       f"the calibrated size or calibrate without --intrinsics")
             K.append(c.K)
             dist.append(c.dist)
     else:

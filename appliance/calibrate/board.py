@@ -105,7 +105,8 @@ class BoardDetector:
             ok, corners = cv2.findChessboardCornersSB(gray, self.board.corners_shape)
             if not ok:
                 return none
-            return Detection(np.arange(self.n_corners), corners.reshape(-1, 2).astype(float), none.marker_ids)
+            uv = corners.reshape(-1, 2).astype(float)
+            return Detection(np.arange(self.n_corners), uv, none.marker_ids)
         corners, ids, _, marker_ids = self._detector.detectBoard(gray)
         markers = none.marker_ids if marker_ids is None else marker_ids.ravel().astype(int)
         if ids is None or len(ids) == 0:
@@ -135,7 +136,8 @@ class BoardDetector:
 
     def caption(self) -> str:
         b = self.board
-        kind = f"ChArUco {b.dictionary}, markers {b.marker_mm:g} mm" if b.type == "charuco" else "chessboard"
+        kind = (f"ChArUco {b.dictionary}, markers {b.marker_mm:g} mm" if b.type == "charuco"
+                else "chessboard")
         return (f"{kind}, {b.columns} x {b.rows} squares of {b.square_mm:g} mm"
                 f"{', inverted' if b.inverted else ''}. Print at 100% and measure a square.")
 

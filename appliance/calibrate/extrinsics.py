@@ -103,9 +103,10 @@ def spanning_tree(poses: np.ndarray, names: tuple[str, ...], root: int) -> tuple
         n, p, c = best
         if n == 0:
             lonely = [names[c] for c in range(V) if c not in done]
-            pairs = {names[c]: [names[o] for o in range(V) if shared[c, o]] for c in range(V) if c not in done}
-            detail = "; ".join(f"{c} shares views only with {o}" if o else f"{c} with none"
-                               for c, o in pairs.items())
+            pairs = {names[c]: [names[o] for o in range(V) if shared[c, o]]
+                     for c in range(V) if c not in done}
+            detail = "; ".join(f"{c} shares views only with {', '.join(o)}" if o
+                               else f"{c} shares a view with no camera" for c, o in pairs.items())
             raise CalibrationError(
                 f"camera(s) {', '.join(lonely)} never see the board at the same time as camera(s) "
                 f"{', '.join(names[d] for d in sorted(done))} ({detail}); record more frames where "
@@ -128,7 +129,8 @@ def one_blas_thread():
     The adjustment's vectors are small (about 40k residuals); OpenBLAS still
     splits each dot product over threads, and on 2 busy cores (the pipeline or a
     training run beside us) each norm() then took 3.9 ms instead of 0.012 ms,
-    making the adjustment ~10x slower. Uses threadpoolctl when installed.
+    making the adjustment 2-3x slower (5 cameras, 100 frame sets: 3.0 s instead of
+    1.1 s). Uses threadpoolctl when installed, else OpenBLAS's own setter.
     """
     try:
         from threadpoolctl import threadpool_limits
@@ -141,7 +143,8 @@ def one_blas_thread():
     libs = []
     try:
         with open("/proc/self/maps") as fh:
-            paths = {ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ln.rstrip().endswith(".so")}
+            paths = {ln.split()[-1] for ln in fh
+                     if "openblas" in ln.lower() and ln.rstrip().endswith(".so")}
     except OSError:
         paths = set()
     for path in sorted(paths):

@@ -98,7 +98,8 @@ def check(obs: Observations, board_desc: str = "the board") -> list[str]:
         counts_v = obs.foreign_ids[v] if obs.foreign_ids else {}
         foreign = sorted(counts_v, key=lambda i: -counts_v[i])
         fids = ", ".join(map(str, foreign[:8])) + (" ..." if len(foreign) > 8 else "")
-        repeated = [i for i in foreign if counts_v[i] >= max(3, REPEATED_ID_FRACTION * obs.marker_frames[v])]
+        often = max(3, REPEATED_ID_FRACTION * obs.marker_frames[v])
+        repeated = [i for i in foreign if counts_v[i] >= often]
         if obs.frames[v] == 0:
             problems.append(f"camera {name}: no frames at all; check its video file")
         elif corners == 0 and obs.marker_frames[v] >= max(1, STRAY_MARKER_FRACTION * obs.frames[v]):

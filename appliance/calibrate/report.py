@@ -15,7 +15,7 @@ import numpy as np
 from ..rig import Rig
 from .extrinsics import Extrinsics
 from .intrinsics import Intrinsics
-from .observations import GRID, Observations, coverage
+from .observations import Observations, coverage
 
 
 
@@ -24,7 +24,7 @@ class CameraReport:
     name: str
     rms_px: float                 # bundle adjustment, corners used
     views_used: int               # board views in the adjustment
-    coverage: float               # 0..1 of the GRID cells with a corner
+    coverage: float               # 0..1 of the 8 x 6 image cells with a corner
     intrinsics_rms_px: float | None = None   # cv2.calibrateCamera, when calibrated here
     intrinsics_views: int | None = None
 
@@ -67,8 +67,9 @@ class Report:
             lines.append(f"{c.name:<14}{c.rms_px:>8.3f}{c.views_used:>7}{100 * c.coverage:>6.0f}%"
                          f"{ir:>10}{iv:>11}")
         if self.edges:
-            lines.append(f"board squares ({self.edges} edges triangulated): mean {self.edge_mean_mm:.3f} mm "
-                         f"for {self.square_mm:g} mm ({100 * (self.edge_mean_mm / self.square_mm - 1):+.2f}%), "
+            off = 100 * (self.edge_mean_mm / self.square_mm - 1)
+            lines.append(f"board squares ({self.edges} edges triangulated): mean "
+                         f"{self.edge_mean_mm:.3f} mm for {self.square_mm:g} mm ({off:+.2f}%), "
                          f"median {self.edge_median_mm:.3f} mm, RMS {self.edge_rms_pct:.2f}%, "
                          f"95% within {self.edge_p95_pct:.2f}%")
         else:
