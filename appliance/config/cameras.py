@@ -6,6 +6,7 @@ from typing import Literal
 from pydantic import Field
 
 from .base import Strict
+from .board import Board
 
 
 class FakeSource(Strict):
@@ -81,3 +82,4 @@ class Calibration(Strict):
 
     file: str = ""
     max_age_days: float = Field(90.0, gt=0)
+    board: Board = Board()  # the board `appliance calibrate` looks for
