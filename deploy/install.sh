@@ -5,12 +5,12 @@
 #   deploy/install.sh              install (the service is not started)
 #   deploy/install.sh --enable     also enable and start easyvis-appliance.service
 #   deploy/install.sh --dry-run    print the steps (as "+ command"), change nothing
-# Options: --prefix DIR (default /opt/easyvis), --config FILE (default config/box.toml).
+# Options: --prefix DIR (default /opt/easyvis), --config FILE (default config/box-v4l2.toml).
 set -euo pipefail
 
 SRC=$(cd "$(dirname "$0")/.." && pwd)
 PREFIX=/opt/easyvis
-CONFIG="$SRC/config/box.toml"
+CONFIG="$SRC/config/box-v4l2.toml"
 ETC=/etc/easyvis
 RULES=/etc/udev/rules.d/99-easyvis.rules
 UNIT=/etc/systemd/system/easyvis-appliance.service

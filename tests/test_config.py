@@ -63,3 +63,10 @@ def test_config_check_command(tmp_path, capsys):
     assert main(["config", "check", str(bad)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("appliance: error: ") and "boxx: unknown key" in err and "Traceback" not in err
+
+
+def test_hardware_config_parses():
+    cfg = load_config(CONFIG / "box-v4l2.toml")
+    assert cfg.source.type == "v4l2"
+    assert [c.serial for c in cfg.source.v4l2.cameras] == [f"EV0-CAM{i}" for i in range(5)]
+    assert cfg.detector.providers[-1] == "CPUExecutionProvider"
