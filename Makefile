@@ -2,7 +2,7 @@
 PY := .venv/bin/python
 CONFIG ?= config/box-5cam.toml
 
-.PHONY: setup run test test-fast train-env snapshot bench clean
+.PHONY: setup run test test-fast train-env snapshot bench clean model
 
 setup:
 	bash deploy/bootstrap.sh
@@ -27,3 +27,10 @@ bench: setup
 
 clean:
 	rm -rf .venv .venv-train .pytest_cache
+
+# The shipped model, reproducibly (hours on this 2-core machine; see models/README.md).
+model: train-env
+	.venv-train/bin/appliance dataset synth --out runs/dataset --images 3000 --seed 0
+	.venv-train/bin/appliance train --data runs/dataset --run runs/train-t --hours 1.5 --scale t
+	.venv-train/bin/appliance train --data runs/dataset --run runs/train-t2 --hours 0.55 \
+	    --init runs/train-t/train/weights/best.pt --lr0 0.002 --export models/easyvis-pose.onnx

@@ -70,7 +70,8 @@ def cmd_train(args) -> int:
     from .train import export, sha256, train
 
     best = train(Path(args.data), Path(args.run), hours=args.hours, epochs=args.epochs,
-                 imgsz=args.imgsz, batch=args.batch, scale=args.scale, seed=args.seed)
+                 imgsz=args.imgsz, batch=args.batch, scale=args.scale, seed=args.seed,
+                 init=Path(args.init) if args.init else None, lr0=args.lr0)
     if args.export:
         out = export(best, Path(args.export))
         print(f"exported {out} sha256 {sha256(out)}")
@@ -130,6 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--scale", choices=["t", "n"], default="t")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--export", default="", help="also export best.pt to this ONNX path")
+    t.add_argument("--init", default="", help="start from these weights (fine-tuning stage)")
+    t.add_argument("--lr0", type=float, default=None, help="initial learning rate (fine-tuning)")
 
     from . import cli_more
 

@@ -55,8 +55,10 @@ def model_yaml(run: Path, scale: str) -> Path:
 
 
 def train(data: Path, run: Path, hours: float = 1.5, epochs: int = 100, imgsz: int = 320,
-          batch: int = 16, scale: str = "t", workers: int = 2, seed: int = 0) -> Path:
-    """Train (or resume) and return the best checkpoint."""
+          batch: int = 16, scale: str = "t", workers: int = 2, seed: int = 0,
+          init: Path | None = None, lr0: float | None = None) -> Path:
+    """Train (or resume) and return the best checkpoint. ``init``: start from these
+    weights (a second, fine-tuning stage) instead of the model YAML."""
     data, run = Path(data).resolve(), Path(run).resolve()
     run.mkdir(parents=True, exist_ok=True)
     _offline_env(run)  # before the import: Ultralytics reads its settings dir at import
@@ -75,11 +77,12 @@ def train(data: Path, run: Path, hours: float = 1.5, epochs: int = 100, imgsz: i
         model = YOLO(str(last))
         model.train(resume=True)
     else:
-        model = YOLO(str(model_yaml(run, scale)), task="pose")
+        model = YOLO(str(init), task="pose") if init else YOLO(str(model_yaml(run, scale)), task="pose")
+        extra = {} if lr0 is None else {"lr0": lr0, "warmup_epochs": 0}
         model.train(data=str(data / "data.yaml"), epochs=epochs, time=hours, imgsz=imgsz,
                     batch=batch, workers=workers, device="cpu", project=str(run), name="train",
                     exist_ok=True, plots=False, amp=False, seed=seed, deterministic=False,
-                    cache="ram", patience=1000, verbose=True)
+                    cache="ram", patience=1000, verbose=True, **extra)
     best = run / "train" / "weights" / "best.pt"
     (run / "train_time.json").write_text(json.dumps({"seconds": time.time() - t0}))
     return best
