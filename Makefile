@@ -28,9 +28,9 @@ bench: setup
 clean:
 	rm -rf .venv .venv-train .pytest_cache
 
-# The shipped model, reproducibly (hours on this 2-core machine; see models/README.md).
+# The shipped model, reproducibly (about 2 h on this 2-core machine; see models/README.md).
 model: train-env
 	.venv-train/bin/appliance dataset synth --out runs/dataset --images 3000 --seed 0
 	.venv-train/bin/appliance train --data runs/dataset --run runs/train-t --hours 1.5 --scale t
-	.venv-train/bin/appliance train --data runs/dataset --run runs/train-t2 --hours 0.55 \
-	    --init runs/train-t/train/weights/best.pt --lr0 0.002 --export models/easyvis-pose.onnx
+	.venv-train/bin/appliance train --data runs/dataset --run runs/train-head --hours 0.45 \
+	    --init runs/train-t/train/weights/best.pt --lr0 0.004 --export models/easyvis-pose.onnx

@@ -60,6 +60,13 @@ def cmd_dataset_synth(args) -> int:
     return 0
 
 
+def cmd_dataset_relabel(args) -> int:
+    from .dataset import relabel
+
+    print(f"wrote {args.out}: {relabel(Path(args.src), Path(args.out))}")
+    return 0
+
+
 def cmd_train(args) -> int:
     import importlib.util
 
@@ -120,6 +127,10 @@ def build_parser() -> argparse.ArgumentParser:
     ds.add_argument("--val-images", type=int, default=300)
     ds.add_argument("--seed", type=int, default=0)
     ds.set_defaults(func=cmd_dataset_synth)
+    dr = dsub.add_parser("relabel", help="rewrite grasper boxes as head boxes (datasets made before they were)")
+    dr.add_argument("--src", required=True)
+    dr.add_argument("--out", required=True)
+    dr.set_defaults(func=cmd_dataset_relabel)
 
     t = add("train", cmd_train, "train the pose model (needs the [train] extra) and export ONNX")
     t.add_argument("--data", default="runs/dataset")

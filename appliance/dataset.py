@@ -5,7 +5,12 @@ wrist, shaft point; ``flip_idx`` swaps the jaws. Beans carry their centre in all
 four keypoint slots, so the model learns a precise bean centre (a box centre is
 not one) and every class has the same keypoint layout.
 Visibility: 2 visible, 1 in the image but occluded, 0 outside the image (x=y=0).
-Boxes are the tight box of each instance's visible pixels (its mask).
+A bean's box is the tight box of its visible pixels (its mask). A grasper's box
+covers its functional head, as under a laparoscope: the in-image keypoints
+(jaws, wrist, shaft point) with a margin, cut to the tool's pixels. A box over
+the whole visible shaft (often across the image to its edge) puts the anchor
+that regresses the keypoints far from them, and the keypoints come out tens of
+pixels off.
 
 Per image the object mask (0 background, 1 + t grasper t, 100 + b bean b) and
 the marker mask are written as PNG, as in the paper's Fig. 5, and the paper's
@@ -52,13 +57,13 @@ def instances(fs: SimFrameSet, v: int) -> list[Instance]:
     h, w = view.ids.shape
     out = []
     for t in range(truth.keypoints_3d.shape[0]):
-        box = _mask_box(view.tool_mask(t), MIN_TOOL_PX)
-        if box is None:
-            continue
         kp = np.zeros((4, 3))
         vis = truth.visibility[v, t]
         kp[:, :2] = np.where(vis[:, None] > 0, truth.keypoints_2d[v, t], 0.0)
         kp[:, 2] = vis
+        box = head_box(view.tool_mask(t), kp)
+        if box is None:
+            continue
         out.append(Instance(0, box, kp))
     for b in range(truth.beans_3d.shape[0]):
         box = _mask_box(view.bean_mask(b), MIN_BEAN_PX)
@@ -68,6 +73,73 @@ def instances(fs: SimFrameSet, v: int) -> list[Instance]:
         c = truth.beans_2d[v, b] if vis > 0 else np.zeros(2)
         out.append(Instance(1, box, np.tile([c[0], c[1], vis], (4, 1))))
     return out
+
+
+def head_box(mask: np.ndarray, kp: np.ndarray, min_px: int = MIN_TOOL_PX):
+    """Box (4,) over a grasper's head: in-image keypoints (4, 3) x y v plus a margin,
+    cut to the tool mask (H, W). None if the head (jaws or wrist) is not in the image."""
+    if not (kp[:3, 2] > 0).any() or mask.sum() < min_px:
+        return None
+    pts = kp[kp[:, 2] > 0, :2]
+    x0, y0 = pts.min(axis=0)
+    x1, y1 = pts.max(axis=0)
+    m = max(10.0, 0.2 * np.hypot(x1 - x0, y1 - y0))
+    h, w = mask.shape
+    x0, y0, x1, y1 = max(0, x0 - m), max(0, y0 - m), min(w, x1 + m), min(h, y1 + m)
+    inside = mask[int(y0):int(np.ceil(y1)), int(x0):int(np.ceil(x1))]
+    ys, xs = np.nonzero(inside)
+    if len(xs) < min_px // 2:
+        return None
+    return np.array([int(x0) + xs.min(), int(y0) + ys.min(), int(x0) + xs.max() + 1,
+                     int(y0) + ys.max() + 1], dtype=float)
+
+
+def relabel(src: Path, dst: Path) -> dict:
+    """Rewrite a dataset's grasper boxes as head boxes from its labels and object masks;
+    images are linked, not copied."""
+    src, dst = Path(src), Path(dst)
+    counts = {"grasper": 0, "dropped": 0, "bean": 0}
+    for split in sorted(p.name for p in (src / "labels").iterdir()):
+        (dst / "labels" / split).mkdir(parents=True, exist_ok=True)
+        (dst / "images").mkdir(parents=True, exist_ok=True)
+        link = dst / "images" / split
+        if not link.exists():
+            link.symlink_to((src / "images" / split).resolve())
+        mask_split = "train" if split == "train" else "S1"  # val masks are stored once, with S1
+        for lab in sorted((src / "labels" / split).glob("*.txt")):
+            mask = cv2.imread(str(src / "masks" / mask_split / f"{lab.stem}_object.png"), cv2.IMREAD_GRAYSCALE)
+            lines, t = [], 0
+            for line in lab.read_text().splitlines():
+                vals = np.array(line.split(), float)
+                if int(vals[0]) == 1:
+                    lines.append(line)
+                    counts["bean"] += 1
+                    continue
+                h, w = mask.shape
+                kp = vals[5:].reshape(4, 3) * (w, h, 1)
+                ids = np.unique(mask[(mask > 0) & (mask < 100)])
+                # the instance whose mask holds its keypoints (graspers are numbered 1 + t)
+                best = max(ids, key=lambda i: _kp_hits(mask == i, kp), default=None)
+                box = None if best is None else head_box(mask == best, kp)
+                if box is None:
+                    counts["dropped"] += 1
+                    continue
+                lines += label_lines([Instance(0, box, kp)], w, h)
+                counts["grasper"] += 1
+            (dst / "labels" / split / lab.name).write_text("\n".join(lines) + ("\n" if lines else ""))
+    text = (src / "data.yaml").read_text().replace(str(src.resolve()), str(dst.resolve()))
+    (dst / "data.yaml").write_text(text)
+    return counts
+
+
+def _kp_hits(mask: np.ndarray, kp: np.ndarray) -> int:
+    h, w = mask.shape
+    n = 0
+    for x, y, v in kp:
+        if v > 0:
+            xi, yi = int(round(x)), int(round(y))
+            n += int(mask[max(0, yi - 2): yi + 3, max(0, xi - 2): xi + 3].any())
+    return n
 
 
 def _mask_box(mask: np.ndarray, min_px: int):

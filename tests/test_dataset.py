@@ -1,0 +1,92 @@
+"""The ST-Pose-style dataset: Ultralytics pose format, masks, the paper's augmentations."""
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from appliance.dataset import VARIANTS, head_box, relabel, synth
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds")
+    counts = synth(out, images=10, seed=3, val_images=5, progress=None)
+    return out, counts
+
+
+def test_layout_and_yaml(ds):
+    out, counts = ds
+    text = (out / "data.yaml").read_text()
+    assert "kpt_shape: [4, 3]" in text and "flip_idx: [1, 0, 2, 3]" in text
+    assert 'names: ["grasper", "bean"]' in text
+    assert len(list((out / "images" / "train").glob("*.jpg"))) == 10
+    for v in VARIANTS:
+        assert len(list((out / "images" / v).glob("*.jpg"))) == 5
+        assert sorted(p.read_text() for p in (out / "labels" / v).glob("*.txt")) == \
+            sorted(p.read_text() for p in (out / "labels" / "S1").glob("*.txt"))
+    assert len(list((out / "masks" / "train").glob("*_object.png"))) == 10
+    assert len(list((out / "masks" / "train").glob("*_marker.png"))) == 10
+
+
+def test_labels_are_consistent(ds):
+    out, _ = ds
+    n_tools = 0
+    for lab in (out / "labels" / "train").glob("*.txt"):
+        for line in lab.read_text().splitlines():
+            v = np.array(line.split(), float)
+            assert v.size == 5 + 12
+            cls, (cx, cy, w, h) = int(v[0]), v[1:5]
+            e = 1e-5
+            assert cls in (0, 1) and -e <= cx - w / 2 and cx + w / 2 <= 1 + e and -e <= cy - h / 2 and cy + h / 2 <= 1 + e
+            kp = v[5:].reshape(4, 3)
+            assert set(np.unique(kp[:, 2])) <= {0, 1, 2}
+            assert np.all(kp[kp[:, 2] == 0, :2] == 0)
+            if cls == 1:  # a bean carries its centre in all four slots
+                assert np.all(kp == kp[0])
+            else:
+                n_tools += 1
+                seen = kp[:3][kp[:3, 2] == 2, :2]
+                # the head box holds the visible jaws and wrist (2 px slack at 640x480)
+                sx, sy = 2 / 640, 2 / 480
+                assert np.all(np.abs(seen[:, 0] - cx) <= w / 2 + sx) and np.all(np.abs(seen[:, 1] - cy) <= h / 2 + sy)
+    assert n_tools >= 3
+
+
+def test_marker_and_background_substitution(ds):
+    out, _ = ds
+    stem = sorted((out / "images" / "S1").glob("*.jpg"))[0].stem
+    s1, s2, s3 = (cv2.imread(str(out / "images" / v / f"{stem}.jpg")).astype(int) for v in ("S1", "S2", "S3"))
+    marker = cv2.imread(str(out / "masks" / "S1" / f"{stem}_marker.png"), cv2.IMREAD_GRAYSCALE) > 0
+    objects = cv2.imread(str(out / "masks" / "S1" / f"{stem}_object.png"), cv2.IMREAD_GRAYSCALE) > 0
+    far = cv2.dilate(marker.astype(np.uint8), np.ones((15, 15), np.uint8)) == 0
+    # S2 changes the marker and (JPEG aside) nothing far from it
+    assert np.abs(s2 - s1)[far].mean() < 2.0
+    if marker.sum() > 20:
+        assert np.abs(s2 - s1)[marker].mean() > 10.0
+    # S3 replaces the background and keeps the objects
+    bg = ~cv2.dilate(objects.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+    assert np.abs(s3 - s1)[bg].mean() > 15.0
+    inner = cv2.erode(objects.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    if inner.sum() > 50:
+        assert np.abs(s3 - s1)[inner].mean() < 6.0
+
+
+def test_head_box():
+    mask = np.zeros((480, 640), bool)
+    mask[100:140, 0:400] = True  # a shaft across the image to its left edge, head at x ~ 380
+    kp = np.array([[390, 110, 2], [392, 130, 2], [370, 120, 2], [330, 120, 2]], float)
+    box = head_box(mask, kp)
+    assert box[0] > 300 and box[2] <= 400  # not the whole shaft
+    assert head_box(mask, np.zeros((4, 3))) is None
+
+
+def test_relabel_round_trip(ds, tmp_path):
+    out, _ = ds
+    counts = relabel(out, tmp_path / "head")
+    assert counts["grasper"] + counts["dropped"] >= 3
+    a = sorted((out / "labels" / "train").glob("*.txt"))
+    b = sorted((tmp_path / "head" / "labels" / "train").glob("*.txt"))
+    assert [p.name for p in a] == [p.name for p in b]
+    # synth already writes head boxes: relabelling it changes nothing
+    assert [p.read_text() for p in a] == [p.read_text() for p in b]
