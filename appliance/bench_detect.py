@@ -163,9 +163,9 @@ def cmd_bench_detector(args) -> int:
 
 def register(sub) -> None:
     """Add ``bench detector`` to the top-level subparsers ``sub``."""
-    from .evaluate import _subcommand
+    from .cli import subcommand_group
 
-    bn = _subcommand(sub, "bench", "measure the speed of parts of the appliance")
+    bn = subcommand_group(sub, "bench", "measure the speed of parts of the appliance")
     p = bn.add_parser("detector", help="5-view frame sets -> detections: median and p99, ours vs Ultralytics")
     p.add_argument("--config", "-c", help="appliance config TOML (default config/box-5cam.toml)")
     p.add_argument("--data", default="runs/dataset")

@@ -13,8 +13,8 @@ centred, grey 114 padding, BGR -> RGB, /255) into one preallocated
 not a padded square). The two jaw tips are symmetric: the detector keeps the
 model's slot order and does not try to order them; the reconstruction does.
 
-Bad frames never raise: a frame that is not ``(H, W, 3)`` uint8 (any size)
-yields an empty list for that view, a warning in the log (once per view and
+Bad frames never raise: a frame that is not ``(H, W, 3)`` uint8 (any size), or
+a blank one (uniform: all black, all white), yields an empty list for that view, a warning in the log (once per view and
 reason) and a count in ``Detector.rejected``; the other views are detected as
 usual. A ModelError naming the file and what is wrong comes from the
 constructor (missing, corrupt or incompatible model) or from a failed inference
@@ -236,11 +236,12 @@ class Detector:
                  conf_threshold: float = 0.35, iou_threshold: float = 0.6, threads: int = 2,
                  *, frame_hw: tuple[int, int] = (480, 640), input_hw: tuple[int, int] | None = None,
                  max_det: int = 100, max_views: int = 8, kpt_shape: tuple[int, int] = (4, 3),
-                 names: Sequence[str] | None = CLASSES, spin: bool = False) -> None:
+                 names: Sequence[str] | None = CLASSES, spin: bool = False, blank_range: int = 8) -> None:
         self.path = Path(model)
         self.conf_threshold = float(conf_threshold)
         self.iou_threshold = float(iou_threshold)
         self.max_det = int(max_det)
+        self.blank_range = int(blank_range)
         providers = list(providers)
         import onnxruntime as ort
 
@@ -296,6 +297,11 @@ class Detector:
             return f"dtype {image.dtype}, expected uint8"
         if image.ndim != 3 or image.shape[2] != 3 or image.shape[0] < 1 or image.shape[1] < 1:
             return f"shape {image.shape}, expected (H, W, 3) BGR"
+        # A uniform frame (lens cap, lights off, a stalled capture) has nothing to find, but a model
+        # can still fire on it: skip it. Every 4th pixel is enough and costs ~20 us.
+        sub = image[::4, ::4]
+        if int(sub.max()) - int(sub.min()) <= self.blank_range:
+            return f"blank frame (uniform, max - min <= {self.blank_range})"
         return None
 
     def _reject(self, view: int, reason: str) -> None:

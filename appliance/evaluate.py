@@ -4,8 +4,9 @@ Object detection is scored by box IoU, pose by OKS with the paper's formula
 
     OKS = sum_i exp(-d_i^2 / (2 s^2 k_i^2)) 1(v_i > 0) / sum_i 1(v_i > 0),  s^2 = box W x H,
 
-k_i per keypoint (config ``detector.oks_sigmas``; a (K,) list for every class or
-an (nc, K) one per class). Matching and AP follow COCOeval exactly (greedy by
+k_i per keypoint (config ``detector.oks_sigmas``: K values for every class, an
+(nc, K) list, or class name -> K values). Ultralytics' own val is far more
+lenient: sigma 1/K and area 0.53 W H, i.e. k = 0.364 for K = 4. Matching and AP follow COCOeval exactly (greedy by
 score, 101 recall points, IoU/OKS thresholds 0.50:0.05:0.95, a ground truth
 without visible keypoints is ignored for pose), so our pose mAP equals
 pycocotools' with ``area = W*H`` and ``kpt_oks_sigmas = k / 2`` (a test checks).
@@ -320,17 +321,6 @@ def table(result: dict, names: dict[int, str] | None = None) -> str:
     return "\n".join(lines)
 
 
-def _subcommand(sub, name: str, help_: str):
-    """The sub-subparsers of top-level command ``name``, made if no one made it yet."""
-    import argparse
-
-    parser = sub.choices.get(name) or sub.add_parser(name, help=help_, description=help_)
-    for action in parser._actions:
-        if isinstance(action, argparse._SubParsersAction):
-            return action
-    return parser.add_subparsers(dest=f"{name}_command", required=True, metavar="ACTION")
-
-
 def cmd_eval_detector(args) -> int:
     from .config import load_config
     from .detect import Detector
@@ -339,7 +329,10 @@ def cmd_eval_detector(args) -> int:
     model = Path(args.model) if args.model else cfg.resolve(cfg.detector.model)
     det = Detector(model, providers=cfg.detector.providers, conf_threshold=args.min_conf,
                    iou_threshold=cfg.detector.iou_threshold, threads=cfg.detector.threads)
-    sigmas = np.asarray(args.oks_sigmas if args.oks_sigmas else cfg.detector.oks_sigmas, float)
+    sigmas = args.oks_sigmas or cfg.detector.oks_sigmas
+    if isinstance(sigmas, dict):  # per class name -> (nc, K)
+        sigmas = [sigmas[det.names[c]] for c in sorted(det.names)]
+    sigmas = np.asarray(sigmas, float)
     result = evaluate(det, Path(args.data), args.variants, sigmas=sigmas,
                       conf_threshold=cfg.detector.conf_threshold, limit=args.limit,
                       symmetric_jaws=not args.ordered_jaws)
@@ -367,7 +360,9 @@ def _plain(o):
 
 def register(sub) -> None:
     """Add ``eval detector`` to the top-level subparsers ``sub``."""
-    ev = _subcommand(sub, "eval", "evaluate parts of the appliance")
+    from .cli import subcommand_group
+
+    ev = subcommand_group(sub, "eval", "evaluate parts of the appliance")
     p = ev.add_parser("detector", help="box and pose P, R, mAP on the validation variants S1-S4 (Table II)")
     p.add_argument("--config", "-c", help="appliance config TOML (default config/box-5cam.toml)")
     p.add_argument("--data", default="runs/dataset")
@@ -376,7 +371,9 @@ def register(sub) -> None:
     p.add_argument("--variants", nargs="+", default=list(VARIANTS))
     p.add_argument("--limit", type=int, default=None, help="at most this many images per variant")
     p.add_argument("--min-conf", type=float, default=0.001, help="detector threshold for the mAP sweep")
-    p.add_argument("--oks-sigmas", type=float, nargs="+", help="override detector.oks_sigmas (K values)")
+    p.add_argument("--oks-sigmas", type=float, nargs="+",
+                   help="override detector.oks_sigmas with K values for every class; "
+                        "0.364 x4 reproduces Ultralytics' val OKS for 4 keypoints (sigma 1/K, area 0.53 WH)")
     p.add_argument("--ordered-jaws", action="store_true",
                    help="score jaw tips in the model's slot order (as Ultralytics val does)")
     p.set_defaults(func=cmd_eval_detector)
