@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# The measurements quoted in the issues' closing notes, in one go, on a quiet machine.
+# Writes runs/bench-*.json and runs/eval-*.json. About 10 minutes, plus --soak (10 more).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+A=.venv/bin/appliance
+mkdir -p runs
+.venv/bin/python bench/render_cost.py | tee runs/bench-render.txt
+$A bench pipeline --duration 20 --out runs/bench-pipeline.json
+if [[ -x .venv-train/bin/appliance ]]; then
+  .venv-train/bin/appliance bench detector --data runs/dataset-head --out runs/bench-detector.json
+else
+  $A bench detector --data runs/dataset-head --out runs/bench-detector.json
+fi
+$A eval detector --data runs/dataset-head --out runs/eval-detector.json
+$A eval reconstruction --detector model --frames 30 --out runs/eval-reconstruction-model.json
+$A eval reconstruction --detector oracle --noise-px 1.0 --frames 30 --perturb-deg 0.2 --perturb-mm 0.3 \
+   --out runs/eval-reconstruction-oracle-perturbed.json
+if [[ "${1:-}" == "--soak" ]]; then
+  $A bench pipeline -c config/box-5cam.toml --duration 600 --out runs/bench-soak.json
+fi
