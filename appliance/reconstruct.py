@@ -223,8 +223,8 @@ class Reconstructor:
         tri = triangulate_robust(self.P, und, np.where(w > 0, w, np.nan), self.reject_px, self.min_views)
         X = tri.X
         err = np.linalg.norm(self.rig.project(X) - uv, axis=-1)  # distorted px, (V, 4)
-        bpe = np.array([np.nanmean(np.where(tri.used[:, k], err[:, k], np.nan))
-                        if tri.used[:, k].any() else np.nan for k in range(4)])
+        ok = tri.used & np.isfinite(err)
+        bpe = np.array([err[ok[:, k], k].mean() if ok[:, k].any() else np.nan for k in range(4)])
         # eq. 1-2: planes through each camera and its wrist-shaft image line
         sv = [v for v in range(V) if np.isfinite(uv[v, WRIST]).all() and np.isfinite(uv[v, SHAFT]).all()]
         u = np.full(3, np.nan)
