@@ -1,7 +1,7 @@
 """``appliance bench detector``: raw 5-view frame sets -> per-view detections, ours vs the stock predictor.
 
-Both run the same ONNX model on the same frames in one process, interleaved
-frame set by frame set so that both see the same machine load. Ours is
+Both run the same ONNX model on the same frames in one process, in alternating
+blocks of frame sets so that both see the same machine load. Ours is
 ``appliance.detect.Detector`` (one rectangular batch for all views,
 preallocated, numpy decode); the stock one is Ultralytics' ``YOLO.predict``
 on a list of the views (only where ultralytics is importable: run from the
@@ -58,7 +58,8 @@ def _stock(model: Path, ims, input_hw, conf: float, iou: float):
 
 
 def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int = 2, warmup: int = 10,
-          conf: float = 0.35, iou: float = 0.6, stock: bool = True, ablation: bool = False) -> dict:
+          conf: float = 0.35, iou: float = 0.6, stock: bool = True, ablation: bool = False,
+          block: int = 30) -> dict:
     """Median and p99 per frame set for ours (with a stage breakdown) and, if available, the stock predictor."""
     from .detect import Detector
 
@@ -99,14 +100,22 @@ def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int
             fn(ims)
     times: dict[str, list[float]] = {k: [] for k in runs}
     cpu: dict[str, list[float]] = {k: [] for k in runs}
+    # Alternate blocks of frame sets, so both see the same load over the run. Not set by set: the
+    # stock session's spinning threads (and torch's) would steal the next run's first milliseconds.
+    done = 0
+    while done < sets:
+        n = min(block, sets - done)
+        for name, fn in runs.items():
+            time.sleep(0.2)
+            for _ in range(n):
+                c0, t0 = time.process_time(), time.perf_counter()
+                fn(ims)
+                times[name].append((time.perf_counter() - t0) * 1e3)
+                cpu[name].append((time.process_time() - c0) * 1e3)
+        done += n
     stages: dict[str, list[float]] = {"letterbox": [], "inference": [], "decode": []}
-    for _ in range(sets):
-        for name, fn in runs.items():   # interleaved: both see the same load
-            c0, t0 = time.process_time(), time.perf_counter()
-            fn(ims)
-            times[name].append((time.perf_counter() - t0) * 1e3)
-            cpu[name].append((time.process_time() - c0) * 1e3)
-        # A stage breakdown of ours, on its own frame set.
+    time.sleep(0.2)
+    for _ in range(min(sets, 50)):  # where ours spends its time
         t0 = time.perf_counter()
         det._ensure_batch(len(ims))
         boxes = [det._fill(i, im) for i, im in enumerate(ims)]

@@ -22,6 +22,8 @@ S4 both.
 from __future__ import annotations
 
 import json
+import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -96,15 +98,22 @@ def head_box(mask: np.ndarray, kp: np.ndarray, min_px: int = MIN_TOOL_PX):
 
 def relabel(src: Path, dst: Path) -> dict:
     """Rewrite a dataset's grasper boxes as head boxes from its labels and object masks;
-    images are linked, not copied."""
+    images are hard-linked (copied across file systems)."""
     src, dst = Path(src), Path(dst)
     counts = {"grasper": 0, "dropped": 0, "bean": 0}
     for split in sorted(p.name for p in (src / "labels").iterdir()):
         (dst / "labels" / split).mkdir(parents=True, exist_ok=True)
         (dst / "images").mkdir(parents=True, exist_ok=True)
-        link = dst / "images" / split
-        if not link.exists():
-            link.symlink_to((src / "images" / split).resolve())
+        # hard links, not a symlinked folder: Ultralytics resolves image paths and would
+        # read the labels next to the originals
+        (dst / "images" / split).mkdir(parents=True, exist_ok=True)
+        for img in (src / "images" / split).glob("*.jpg"):
+            out = dst / "images" / split / img.name
+            if not out.exists():
+                try:
+                    os.link(img, out)
+                except OSError:
+                    shutil.copy2(img, out)
         mask_split = "train" if split == "train" else "S1"  # val masks are stored once, with S1
         for lab in sorted((src / "labels" / split).glob("*.txt")):
             mask = cv2.imread(str(src / "masks" / mask_split / f"{lab.stem}_object.png"), cv2.IMREAD_GRAYSCALE)

@@ -276,7 +276,7 @@ class Detector:
         self._slot_hw: list[tuple[int, int] | None] = []
         self._boxes: dict[tuple[int, int], Letterbox] = {}
         self._resized: dict[tuple[int, int], np.ndarray] = {}
-        self._bound: dict[int, tuple[object, np.ndarray]] = {}
+        self._bound: dict[int, tuple] = {}  # views -> (io binding, output buffer, its OrtValues)
 
     @classmethod
     def from_config(cls, cfg, resolve: Callable[[str], Path] = Path, **kwargs) -> Detector:
@@ -383,12 +383,14 @@ class Detector:
             # so later calls neither allocate nor copy.
             out = self.session.run([self._output], {self.info.input_name: batch})[0]
             binding = self.session.io_binding()
-            binding.bind_ortvalue_input(self.info.input_name, ort.OrtValue.ortvalue_from_numpy(batch))
             buf = np.empty_like(out)
-            binding.bind_ortvalue_output(self._output, ort.OrtValue.ortvalue_from_numpy(buf))
-            self._bound[n] = (binding, buf)
+            # The OrtValues wrap the numpy memory (no copy); keep them alive with the binding.
+            values = (ort.OrtValue.ortvalue_from_numpy(batch), ort.OrtValue.ortvalue_from_numpy(buf))
+            binding.bind_ortvalue_input(self.info.input_name, values[0])
+            binding.bind_ortvalue_output(self._output, values[1])
+            self._bound[n] = (binding, buf, values)
             return out
-        binding, buf = bound
+        binding, buf, _ = bound
         self.session.run_with_iobinding(binding)
         return buf
 
