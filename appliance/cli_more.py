@@ -28,10 +28,4 @@ def register(sub, add, with_config) -> None:
     r.add_argument("--quiet", action="store_true", help="no stats line once a second")
     r.add_argument("--no-publish", action="store_true", help="do not open a Zenoh session")
     for module in MODULES:
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            if exc.name != module:
-                raise
-            continue  # a stage not installed in this build
-        mod.register(sub)
+        importlib.import_module(module).register(sub)
