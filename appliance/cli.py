@@ -67,6 +67,13 @@ def cmd_dataset_relabel(args) -> int:
     return 0
 
 
+def cmd_dataset_crops(args) -> int:
+    from .dataset import head_crops
+
+    print(f"wrote {args.data}: {head_crops(Path(args.data), max_images=args.images, seed=args.seed)}")
+    return 0
+
+
 def cmd_train(args) -> int:
     import importlib.util
 
@@ -131,6 +138,11 @@ def build_parser() -> argparse.ArgumentParser:
     dr.add_argument("--src", required=True)
     dr.add_argument("--out", required=True)
     dr.set_defaults(func=cmd_dataset_relabel)
+    dc = dsub.add_parser("crops", help="add native-resolution windows around grasper heads (for the refine pass)")
+    dc.add_argument("--data", required=True, help="dataset folder (its train split gets the crops)")
+    dc.add_argument("--images", type=int, default=None, help="at most this many crops")
+    dc.add_argument("--seed", type=int, default=0)
+    dc.set_defaults(func=cmd_dataset_crops)
 
     t = add("train", cmd_train, "train the pose model (needs the [train] extra) and export ONNX")
     t.add_argument("--data", default="runs/dataset")

@@ -101,7 +101,8 @@ def relabel(src: Path, dst: Path) -> dict:
     images are hard-linked (copied across file systems)."""
     src, dst = Path(src), Path(dst)
     counts = {"grasper": 0, "dropped": 0, "bean": 0}
-    for split in sorted(p.name for p in (src / "labels").iterdir()):
+    # only split folders: Ultralytics leaves ``<split>.cache`` files beside them
+    for split in sorted(p.name for p in (src / "labels").iterdir() if p.is_dir()):
         (dst / "labels" / split).mkdir(parents=True, exist_ok=True)
         (dst / "images").mkdir(parents=True, exist_ok=True)
         # hard links, not a symlinked folder: Ultralytics resolves image paths and would
@@ -286,3 +287,77 @@ def synth(out: Path, images: int, seed: int = 0, val_images: int = 300,
                                                   "train_augment_p": {"marker": augment_p[0], "background": augment_p[1]}},
                                                  indent=2))
     return counts
+
+
+def _read_labels(path: Path, w: int, h: int) -> list[Instance]:
+    out = []
+    for line in path.read_text().splitlines():
+        vals = np.array(line.split(), float)
+        cx, cy, bw, bh = vals[1:5] * (w, h, w, h)
+        box = np.array([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2])
+        out.append(Instance(int(vals[0]), box, vals[5:].reshape(-1, 3) * (w, h, 1)))
+    return out
+
+
+def crop_instances(insts: list[Instance], x0: int, y0: int, w: int, h: int,
+                   min_keep: float = 0.5) -> list[Instance]:
+    """Labels of the window (x0, y0, w, h): boxes clipped to it (dropped below
+    ``min_keep`` of their area), keypoints outside it marked 0 (x = y = 0)."""
+    out = []
+    for inst in insts:
+        b = inst.box - (x0, y0, x0, y0)
+        c = np.clip(b, 0, (w, h, w, h))
+        area = max(1e-9, (b[2] - b[0]) * (b[3] - b[1]))
+        if (c[2] - c[0]) * (c[3] - c[1]) < min_keep * area or min(c[2] - c[0], c[3] - c[1]) < 3:
+            continue
+        kp = inst.keypoints.copy()
+        kp[:, :2] -= (x0, y0)
+        out_of = (kp[:, 2] == 0) | (kp[:, 0] < 0) | (kp[:, 1] < 0) | (kp[:, 0] >= w) | (kp[:, 1] >= h)
+        kp[out_of] = 0.0
+        if inst.cls == 0 and not (kp[:3, 2] > 0).any():
+            continue
+        out.append(Instance(inst.cls, c, kp))
+    return out
+
+
+def head_crops(data: Path, size: tuple[int, int] = (320, 256), max_images: int | None = None,
+               seed: int = 0, split: str = "train") -> dict:
+    """Add native-resolution windows (W, H) around grasper heads to a dataset's split.
+
+    The detector's refine pass runs the model on such windows cut from the full
+    frame (no downscaling), so it must see tools at that scale, twice the size
+    they have in a letterboxed 640x480 frame. Written next to the originals as
+    ``crop_<stem>.jpg``; the window's offset from the head is random."""
+    data = Path(data)
+    rng = np.random.default_rng(seed)
+    cw, ch = size
+    labels = sorted(p for p in (data / "labels" / split).glob("*.txt") if not p.name.startswith("crop_"))
+    rng.shuffle(labels)
+    n = 0
+    for lab in labels:
+        if max_images is not None and n >= max_images:
+            break
+        img_path = data / "images" / split / f"{lab.stem}.jpg"
+        img = cv2.imread(str(img_path))
+        if img is None:
+            continue
+        h, w = img.shape[:2]
+        insts = _read_labels(lab, w, h)
+        tools = [i for i in insts if i.cls == 0]
+        if not tools or w < cw or h < ch:
+            continue
+        tool = tools[rng.integers(len(tools))]
+        cx, cy = (tool.box[:2] + tool.box[2:]) / 2
+        cx += rng.uniform(-0.25, 0.25) * cw
+        cy += rng.uniform(-0.25, 0.25) * ch
+        x0 = int(np.clip(round(cx - cw / 2), 0, w - cw))
+        y0 = int(np.clip(round(cy - ch / 2), 0, h - ch))
+        kept = crop_instances(insts, x0, y0, cw, ch)
+        if not any(i.cls == 0 for i in kept):
+            continue
+        stem = f"crop_{lab.stem}"
+        cv2.imwrite(str(data / "images" / split / f"{stem}.jpg"), img[y0:y0 + ch, x0:x0 + cw],
+                    [cv2.IMWRITE_JPEG_QUALITY, 93])
+        (data / "labels" / split / f"{stem}.txt").write_text("\n".join(label_lines(kept, cw, ch)) + "\n")
+        n += 1
+    return {"crops": n, "split": split, "size": [cw, ch]}

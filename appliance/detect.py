@@ -13,6 +13,14 @@ centred, grey 114 padding, BGR -> RGB, /255) into one preallocated
 not a padded square). The two jaw tips are symmetric: the detector keeps the
 model's slot order and does not try to order them; the reconstruction does.
 
+Refine pass (``refine``): a letterboxed 640x480 frame shows a grasper at half
+size, and its keypoints come out a few pixels off. With ``refine`` on, every
+grasper found is looked at again in a second call: a window of the input size
+cut from the frame at native resolution around its box (no scaling; the model
+is trained on such windows too, ``appliance dataset crops``), all windows of the
+frame set in one batch. The window's keypoints replace the first pass's where
+they fall inside it; beans keep the first pass (they are already ~1 px).
+
 Bad frames never raise: a frame that is not ``(H, W, 3)`` uint8 (any size), or
 a blank one (uniform: all black, all white), yields an empty list for that view, a warning in the log (once per view and
 reason) and a count in ``Detector.rejected``; the other views are detected as
@@ -200,6 +208,9 @@ def _make_session(path: Path, providers: Sequence[str], threads: int, spin: bool
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
     opts.log_severity_level = 3
+    # The memory-pattern planner keeps one arena plan per batch size seen (5 views, 10 windows,
+    # ...): 26 MB more at 10 views, for no measurable speed (bench detector).
+    opts.enable_mem_pattern = False
     if not spin:
         # Idle pool threads otherwise busy-wait after each op; on 2 cores shared with capture and
         # rendering that spinning costs more than it saves (measured: bench detector --ablation).
@@ -236,12 +247,19 @@ class Detector:
                  conf_threshold: float = 0.35, iou_threshold: float = 0.6, threads: int = 2,
                  *, frame_hw: tuple[int, int] = (480, 640), input_hw: tuple[int, int] | None = None,
                  max_det: int = 100, max_views: int = 8, kpt_shape: tuple[int, int] = (4, 3),
-                 names: Sequence[str] | None = CLASSES, spin: bool = False, blank_range: int = 8) -> None:
+                 names: Sequence[str] | None = CLASSES, spin: bool = False, blank_range: int = 8,
+                 refine: bool = False, refine_min_score: float | None = None,
+                 refine_max_per_view: int = 4) -> None:
         self.path = Path(model)
         self.conf_threshold = float(conf_threshold)
         self.iou_threshold = float(iou_threshold)
         self.max_det = int(max_det)
         self.blank_range = int(blank_range)
+        self.refine = bool(refine)
+        # which graspers get a window: the confident ones, at most a few per view (a box has two
+        # tools; an mAP sweep at conf 0.001 must not cut a window for every weak candidate)
+        self.refine_min_score = self.conf_threshold if refine_min_score is None else float(refine_min_score)
+        self.refine_max_per_view = int(refine_max_per_view)
         providers = list(providers)
         import onnxruntime as ort
 
@@ -273,20 +291,21 @@ class Detector:
         self._warned: set[tuple[int, str]] = set()
         self._output = self.session.get_outputs()[0].name
         self._batch = np.empty((0, 3, *self.input_hw), np.float32)
+        self._windows = np.empty((0, 3, *self.input_hw), np.float32)
         self._slot_hw: list[tuple[int, int] | None] = []
         self._boxes: dict[tuple[int, int], Letterbox] = {}
         self._resized: dict[tuple[int, int], np.ndarray] = {}
-        self._bound: dict[int, tuple] = {}  # views -> (io binding, output buffer, its OrtValues)
+        self._bound: dict[tuple[str, int], tuple] = {}  # (batch, n) -> (io binding, output, OrtValues)
 
     @classmethod
     def from_config(cls, cfg, resolve: Callable[[str], Path] = Path, **kwargs) -> Detector:
         """From an ``appliance.config.Detector`` section; ``resolve`` maps the model path (cfg.resolve)."""
         return cls(resolve(cfg.model), providers=list(cfg.providers), conf_threshold=cfg.conf_threshold,
-                   iou_threshold=cfg.iou_threshold, threads=cfg.threads, **kwargs)
+                   iou_threshold=cfg.iou_threshold, threads=cfg.threads, refine=cfg.refine, **kwargs)
 
     def __repr__(self) -> str:
         return (f"Detector({self.path.name}, {self.provider}, input {self.input_hw[0]}x{self.input_hw[1]}, "
-                f"{self.info.nc} classes, {self.nk} keypoints)")
+                f"{self.info.nc} classes, {self.nk} keypoints{', refine' if self.refine else ''})")
 
     # -- input -------------------------------------------------------------------------------
     def _check(self, view: int, image) -> str | None:
@@ -315,7 +334,7 @@ class Detector:
         if self._batch.shape[0] < n:
             self._batch = np.full((n, 3, *self.input_hw), PAD_VALUE / 255.0, np.float32)
             self._slot_hw = [None] * n
-            self._bound.clear()
+            self._bound = {k: b for k, b in self._bound.items() if k[0] != "frames"}
         return self._batch
 
     def _fill(self, slot: int, image: np.ndarray) -> Letterbox:
@@ -360,13 +379,49 @@ class Detector:
             raise ModelError(f"{self.path}: inference on {self.provider} failed: {exc}") from exc
         for slot, v in enumerate(present):
             out[v] = self._decode(raw[slot], boxes[slot])
+        if self.refine:
+            self._refine(images, out)
         return out
 
-    def _infer(self, n: int) -> np.ndarray:
-        """Raw output (n, 4 + nc + 3K, A) for the first n slots of the batch."""
+    def _refine(self, images: Sequence[np.ndarray | None], out: list[list[Detection]]) -> None:
+        """Second pass: each grasper again in a native-resolution window around its box."""
+        wh, ww = self.input_hw
+        jobs = []  # (view, index in out[view], x0, y0)
+        for v, dets in enumerate(out):
+            fh, fw = images[v].shape[:2] if dets else (0, 0)
+            if fh < wh or fw < ww:
+                continue
+            tools = [j for j, d in enumerate(dets) if d.cls == 0 and d.score >= self.refine_min_score]
+            for j in sorted(tools, key=lambda j: -dets[j].score)[:self.refine_max_per_view]:
+                d = dets[j]
+                cx, cy = (d.box[0] + d.box[2]) / 2, (d.box[1] + d.box[3]) / 2
+                x0 = int(np.clip(round(cx - ww / 2), 0, fw - ww))
+                y0 = int(np.clip(round(cy - wh / 2), 0, fh - wh))
+                jobs.append((v, j, x0, y0))
+        if not jobs:
+            return
+        if self._windows.shape[0] < len(jobs):
+            self._windows = np.empty((len(jobs), 3, wh, ww), np.float32)
+        for slot, (v, _, x0, y0) in enumerate(jobs):
+            win = images[v][y0:y0 + wh, x0:x0 + ww]
+            np.multiply(win[:, :, ::-1].transpose(2, 0, 1), np.float32(1 / 255.0),
+                        out=self._windows[slot], casting="unsafe")
+        try:
+            raw = self._infer(len(jobs), self._windows, "windows")
+        except Exception as exc:
+            raise ModelError(f"{self.path}: inference on {self.provider} failed: {exc}") from exc
+        ident = Letterbox((wh, ww), wh, ww, 0, 0)
+        for slot, (v, j, x0, y0) in enumerate(jobs):
+            first = out[v][j]
+            cands = [d for d in self._decode(raw[slot], ident) if d.cls == 0]
+            if cands:
+                out[v][j] = _merge(first, cands, x0, y0, ww, wh, images[v].shape[:2])
+
+    def _infer(self, n: int, source: np.ndarray | None = None, key: str = "frames") -> np.ndarray:
+        """Raw output (n, 4 + nc + 3K, A) for the first n slots of the batch (or of ``source``)."""
         import onnxruntime as ort
 
-        batch = self._batch[:n]
+        batch = (self._batch if source is None else source)[:n]
         b = self.info.batch
         if b is not None and b != n:
             # A fixed-batch export: run it in chunks of its batch size.
@@ -377,7 +432,7 @@ class Detector:
                     chunk = np.concatenate([chunk, np.repeat(chunk[-1:], b - chunk.shape[0], 0)])
                 parts.append(self.session.run([self._output], {self.info.input_name: chunk})[0])
             return np.concatenate(parts)[:n]
-        bound = self._bound.get(n)
+        bound = self._bound.get((key, n))
         if bound is None:
             # First time with n views: learn the output shape, then bind input and output buffers
             # so later calls neither allocate nor copy.
@@ -388,7 +443,7 @@ class Detector:
             values = (ort.OrtValue.ortvalue_from_numpy(batch), ort.OrtValue.ortvalue_from_numpy(buf))
             binding.bind_ortvalue_input(self.info.input_name, values[0])
             binding.bind_ortvalue_output(self._output, values[1])
-            self._bound[n] = (binding, buf, values)
+            self._bound[(key, n)] = (binding, buf, values)
             return out
         binding, buf, _ = bound
         self.session.run_with_iobinding(binding)
@@ -436,3 +491,36 @@ class Detector:
     def warmup(self, views: int = 5, frame_hw: tuple[int, int] = (480, 640)) -> None:
         """Run a grey frame set once, so the first real frame set is not the slow one."""
         self.detect([np.full((*frame_hw, 3), PAD_VALUE, np.uint8)] * views)
+
+
+def _merge(first: Detection, cands: list[Detection], x0: int, y0: int, ww: int, wh: int,
+           frame_hw: tuple[int, int], edge: float = 2.0) -> Detection:
+    """The first-pass grasper with what its window saw: the window's detection that
+    overlaps it most (window pixels, offset x0, y0) gives the keypoints inside the window
+    and the box sides not cut by it."""
+    box = first.box - (x0, y0, x0, y0)
+    ious = [_iou(box, c.box) for c in cands]
+    best = int(np.argmax(ious))
+    if ious[best] < 0.3:
+        return first
+    c = cands[best]
+    fh, fw = frame_hw
+    inside = (c.keypoints[:, 0] > edge) & (c.keypoints[:, 0] < ww - edge) & \
+        (c.keypoints[:, 1] > edge) & (c.keypoints[:, 1] < wh - edge)
+    kp = np.where(inside[:, None], c.keypoints + (x0, y0), first.keypoints)
+    conf = np.where(inside, c.kpt_conf, first.kpt_conf)
+    # a box side at the window's edge (not the frame's) was cut by the window: keep the first pass's
+    cut = np.array([c.box[0] <= edge and x0 > 0, c.box[1] <= edge and y0 > 0,
+                    c.box[2] >= ww - edge and x0 + ww < fw, c.box[3] >= wh - edge and y0 + wh < fh])
+    b = np.where(cut, first.box, c.box + (x0, y0, x0, y0))
+    for a in (b, kp, conf):
+        a.setflags(write=False)
+    return Detection(0, first.score, b, kp, conf)
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    iw = min(a[2], b[2]) - max(a[0], b[0])
+    ih = min(a[3], b[3]) - max(a[1], b[1])
+    inter = max(iw, 0.0) * max(ih, 0.0)
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0

@@ -18,6 +18,7 @@ two jaw assignments, and the jaw pixel error always does.
 """
 from __future__ import annotations
 
+import argparse
 import json
 import time
 from dataclasses import dataclass
@@ -327,8 +328,10 @@ def cmd_eval_detector(args) -> int:
 
     cfg = load_config(getattr(args, "config", None))
     model = Path(args.model) if args.model else cfg.resolve(cfg.detector.model)
+    refine = cfg.detector.refine if args.refine is None else args.refine
     det = Detector(model, providers=cfg.detector.providers, conf_threshold=args.min_conf,
-                   iou_threshold=cfg.detector.iou_threshold, threads=cfg.detector.threads)
+                   iou_threshold=cfg.detector.iou_threshold, threads=cfg.detector.threads,
+                   refine=refine, refine_min_score=cfg.detector.conf_threshold)
     sigmas = args.oks_sigmas or cfg.detector.oks_sigmas
     if isinstance(sigmas, dict):  # per class name -> (nc, K)
         sigmas = [sigmas[det.names[c]] for c in sorted(det.names)]
@@ -337,6 +340,7 @@ def cmd_eval_detector(args) -> int:
                       conf_threshold=cfg.detector.conf_threshold, limit=args.limit,
                       symmetric_jaws=not args.ordered_jaws)
     result["provider"] = det.provider
+    result["refine"] = det.refine
     import hashlib
 
     result["model_sha256"] = hashlib.sha256(model.read_bytes()).hexdigest()
@@ -374,6 +378,8 @@ def register(sub) -> None:
     p.add_argument("--oks-sigmas", type=float, nargs="+",
                    help="override detector.oks_sigmas with K values for every class; "
                         "0.364 x4 reproduces Ultralytics' val OKS for 4 keypoints (sigma 1/K, area 0.53 WH)")
+    p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
+                   help="the second pass on native-resolution windows (default: detector.refine)")
     p.add_argument("--ordered-jaws", action="store_true",
                    help="score jaw tips in the model's slot order (as Ultralytics val does)")
     p.set_defaults(func=cmd_eval_detector)

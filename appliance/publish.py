@@ -105,7 +105,10 @@ def zenoh_config(cfg: Zenoh) -> zenoh.Config:
         "scouting": {"multicast": {"enabled": scouting}, "gossip": {"enabled": scouting}},
         "transport": {"link": {"tx": {"queue": {"congestion_control": {"drop": {
             "wait_before_drop": DROP_WAIT_US,
-            "max_wait_before_drop_fragments": DROP_WAIT_FRAGMENTS_US}}}}}},
+            "max_wait_before_drop_fragments": DROP_WAIT_FRAGMENTS_US}}}}},
+            # The shared-memory transport maps a 32 MB pool per session for zero-copy to
+            # same-host peers; our samples are <100 kB JPEGs and the displays are other machines.
+            "shared_memory": {"enabled": False}},
     }
     try:
         return zenoh.Config.from_json5(json.dumps(doc))

@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from appliance.dataset import VARIANTS, head_box, relabel, synth
+from appliance.dataset import VARIANTS, Instance, _read_labels, crop_instances, head_box, head_crops, relabel, synth
 
 
 @pytest.fixture(scope="module")
@@ -83,10 +83,55 @@ def test_head_box():
 
 def test_relabel_round_trip(ds, tmp_path):
     out, _ = ds
+    (out / "labels" / "train.cache").write_bytes(b"ultralytics cache")
     counts = relabel(out, tmp_path / "head")
     assert counts["grasper"] + counts["dropped"] >= 3
     a = sorted((out / "labels" / "train").glob("*.txt"))
     b = sorted((tmp_path / "head" / "labels" / "train").glob("*.txt"))
     assert [p.name for p in a] == [p.name for p in b]
+    # Ultralytics' label caches beside the split folders are not splits
+    assert sorted(p.name for p in (tmp_path / "head" / "labels").iterdir()) == ["S1", "S2", "S3", "S4", "train"]
     # synth already writes head boxes: relabelling it changes nothing
     assert [p.read_text() for p in a] == [p.read_text() for p in b]
+
+
+def test_crop_instances_shift_clip_and_drop():
+    tool = Instance(0, np.array([100., 100., 200., 180.]),
+                    np.array([[190, 170, 2], [195, 160, 2], [150, 140, 1], [105, 105, 2]], float))
+    bean = Instance(1, np.array([10., 10., 20., 20.]), np.tile([15., 15., 2.], (4, 1)))
+    edge = Instance(1, np.array([298., 50., 310., 60.]), np.tile([304., 55., 2.], (4, 1)))  # 1/6 inside
+    (t,) = crop_instances([tool, bean, edge], 120, 90, 180, 150)
+    np.testing.assert_allclose(t.box, [0, 10, 80, 90])
+    np.testing.assert_allclose(t.keypoints, [[70, 80, 2], [75, 70, 2], [30, 50, 1], [0, 0, 0]])
+    # a grasper whose jaws and wrist are all outside is no grasper in the window
+    assert crop_instances([tool], 170, 0, 100, 120) == []
+
+
+def test_head_crops_are_native_pixels_of_the_frame(ds, tmp_path):
+    out, _ = ds
+    import shutil
+
+    data = tmp_path / "crops"
+    shutil.copytree(out, data)
+    info = head_crops(data, size=(320, 256), seed=1)
+    crops = sorted((data / "labels" / "train").glob("crop_*.txt"))
+    assert info["crops"] == len(crops) >= 3
+    for lab in crops:
+        img = cv2.imread(str(data / "images" / "train" / f"{lab.stem}.jpg"))
+        assert img.shape == (256, 320, 3)
+        full = cv2.imread(str(data / "images" / "train" / f"{lab.stem[5:]}.jpg"))
+        # the crop is a window of the frame, unscaled: find it there exactly
+        res = cv2.matchTemplate(full, img, cv2.TM_SQDIFF_NORMED)
+        _, _, (x0, y0), _ = cv2.minMaxLoc(res)
+        assert res.min() < 0.01
+        got = _read_labels(lab, 320, 256)
+        want = crop_instances(_read_labels(data / "labels" / "train" / f"{lab.stem[5:]}.txt", 640, 480),
+                              x0, y0, 320, 256)
+        assert [g.cls for g in got] == [w.cls for w in want] and 0 in [g.cls for g in got]
+        for g, w in zip(got, want):
+            np.testing.assert_allclose(g.box, w.box, atol=0.01)
+            np.testing.assert_allclose(g.keypoints, w.keypoints, atol=0.01)
+    # running it again cuts from the originals (same names), not crops of crops
+    head_crops(data, size=(320, 256), seed=2)
+    assert len(list((data / "labels" / "train").glob("crop_*.txt"))) == len(crops)
+    assert all(not p.name.startswith("crop_crop_") for p in (data / "labels" / "train").glob("*"))

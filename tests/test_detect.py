@@ -22,7 +22,7 @@ from appliance.errors import ModelError
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "models" / "easyvis-pose.onnx"
-DATASET = REPO / "runs" / "dataset-head"
+DATASET = REPO / "runs" / "dataset-h"
 
 
 # -- a minimal ONNX writer (protobuf by hand): enough for Constant-output test models --------------
@@ -277,6 +277,50 @@ def test_from_config(fixed):
     assert det.conf_threshold == 0.65 and det.path == fixed
     assert [d.score for d in det.detect([_frame()])[0]] == [pytest.approx(0.9),
                                                                                        pytest.approx(0.7)]
+
+
+def _det(box, kps, conf=(0.9, 0.9, 0.9, 0.9), cls=0, score=0.8):
+    return Detection(cls, score, np.asarray(box, float), np.asarray(kps, float), np.asarray(conf, float))
+
+
+def test_refine_merge_takes_the_window_inside_and_keeps_the_rest():
+    from appliance.detect import _merge
+
+    first = _det([300, 200, 420, 300], [[400, 290], [410, 280], [350, 250], [305, 205]], (0.5,) * 4)
+    # window at (200, 150) of size 320x256 (W x H); its view of the grasper, in window pixels:
+    far = _det([0, 0, 20, 20], [[1, 1]] * 4)
+    near = _det([101, 52, 219, 149], [[201.5, 139.0], [209.0, 131.0], [151.0, 99.0], [0.5, 50.0]],
+                (0.8, 0.7, 0.6, 0.4))
+    m = _merge(first, [far, near], 200, 150, 320, 256, (480, 640))
+    np.testing.assert_allclose(m.box, [301, 202, 419, 299])
+    np.testing.assert_allclose(m.keypoints, [[401.5, 289.0], [409.0, 281.0], [351.0, 249.0],
+                                             [305.0, 205.0]])         # the shaft point sat on the window's edge
+    np.testing.assert_allclose(m.kpt_conf, [0.8, 0.7, 0.6, 0.5])
+    assert m.cls == 0 and m.score == 0.8 and not m.keypoints.flags.writeable
+    # the window's box ends at its left edge, inside the frame: that side is the first pass's
+    cut = _det([0, 52, 219, 149], near.keypoints, near.kpt_conf)
+    np.testing.assert_allclose(_merge(first, [cut], 200, 150, 320, 256, (480, 640)).box, [300, 202, 419, 299])
+    # ... but at the frame's own edge (window at x 0) it is real
+    np.testing.assert_allclose(_merge(_det([0, 200, 120, 300], first.keypoints), [cut], 0, 150, 320, 256,
+                                      (480, 640)).box[0], 0)
+    # nothing that overlaps: the first pass stands
+    assert _merge(first, [far], 200, 150, 320, 256, (480, 640)) is first
+
+
+def test_refine_runs_one_more_batch_and_maps_windows_back(fixed):
+    # The fixed model predicts the same in every window: its grasper, in window pixels, overlaps
+    # the first pass's (IoU 0.25 < 0.3 here), so the first pass stands; the pass ran (bound once).
+    plain, refined = Detector(fixed), Detector(fixed, refine=True)
+    frames = [_frame(seed=i) for i in range(3)]
+    a, b = plain.detect(frames), refined.detect(frames)
+    for va, vb in zip(a, b):
+        assert [(d.cls, d.score) for d in va] == [(d.cls, d.score) for d in vb]
+        for x, y in zip(va, vb):
+            np.testing.assert_allclose(x.keypoints, y.keypoints)
+    assert ("windows", 6) in refined._bound and refined._windows.shape == (6, 3, 256, 320)
+    assert "refine" in repr(refined) and "refine" not in repr(plain)
+    # a frame smaller than the window is not refined (and does not fail)
+    assert len(refined.detect([_frame(200, 300)])[0]) == 4
 
 
 # -- the real model ----------------------------------------------------------------------------------

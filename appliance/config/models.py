@@ -17,8 +17,26 @@ class Detector(Strict):
     iou_threshold: float = Field(0.6, gt=0, lt=1)
     kpt_conf_threshold: float = Field(0.3, ge=0, lt=1)
     threads: int = Field(2, ge=1, le=64)
-    # OKS per-keypoint constants k_i: jaw, jaw, wrist, shaft (paper eq. 7)
-    oks_sigmas: list[float] = [0.025, 0.025, 0.025, 0.05]
+    # second pass on a native-resolution window around each grasper (detect.py)
+    refine: bool = True
+    # OKS per-keypoint constants k_i (paper eq. 7), per class: jaw, jaw, wrist, shaft for a
+    # grasper; a bean's four slots all hold its centre, and a bean is ~15 px, so its k is wider
+    # (k 0.1 of a 15 px bean: OKS 0.5 at ~1.8 px)
+    oks_sigmas: dict[str, list[float]] = {"grasper": [0.025, 0.025, 0.025, 0.05],
+                                          "bean": [0.1, 0.1, 0.1, 0.1]}
+
+    @field_validator("oks_sigmas")
+    @classmethod
+    def _one_k_per_keypoint(cls, v: dict[str, list[float]]) -> dict[str, list[float]]:
+        for name in ("grasper", "bean"):
+            if name not in v:
+                raise ValueError(f"needs an entry for class {name!r} (grasper and bean, 4 values each)")
+        for name, ks in v.items():
+            if name not in ("grasper", "bean"):
+                raise ValueError(f"unknown class {name!r}; the classes are grasper and bean")
+            if len(ks) != 4 or any(not k > 0 for k in ks):
+                raise ValueError(f"{name}: needs 4 positive values (jaw_a, jaw_b, wrist, shaft), got {ks}")
+        return v
 
 
 class Reconstruct(Strict):
