@@ -249,7 +249,7 @@ class Detector:
                  max_det: int = 100, max_views: int = 8, kpt_shape: tuple[int, int] = (4, 3),
                  names: Sequence[str] | None = CLASSES, spin: bool = False, blank_range: int = 8,
                  refine: bool = False, refine_min_score: float | None = None,
-                 refine_max_per_view: int = 4) -> None:
+                 refine_max_per_view: int = 4, window_hw: tuple[int, int] | None = None) -> None:
         self.path = Path(model)
         self.conf_threshold = float(conf_threshold)
         self.iou_threshold = float(iou_threshold)
@@ -281,6 +281,11 @@ class Detector:
         elif not info.dynamic and tuple(input_hw) != info.imgsz:
             raise ModelError(f"{self.path}: model has a fixed input {info.imgsz}, not {tuple(input_hw)}")
         self.input_hw = tuple(int(x) for x in input_hw)
+        # refine / tracking windows: the network input by default (the training crops' size)
+        self.window_hw = self.input_hw if window_hw is None else tuple(int(x) for x in window_hw)
+        if not info.dynamic and self.window_hw != self.input_hw:
+            raise ModelError(f"{self.path}: model has a fixed input {info.imgsz}; windows of "
+                             f"{self.window_hw} need a dynamic-shape export")
         if trt:
             self.session = _make_session(self.path, providers, int(threads), spin,
                                          trt_shape=(info.input_name, max_views, self.input_hw))
@@ -301,7 +306,8 @@ class Detector:
     def from_config(cls, cfg, resolve: Callable[[str], Path] = Path, **kwargs) -> Detector:
         """From an ``appliance.config.Detector`` section; ``resolve`` maps the model path (cfg.resolve)."""
         return cls(resolve(cfg.model), providers=list(cfg.providers), conf_threshold=cfg.conf_threshold,
-                   iou_threshold=cfg.iou_threshold, threads=cfg.threads, refine=cfg.refine, **kwargs)
+                   iou_threshold=cfg.iou_threshold, threads=cfg.threads, refine=cfg.refine,
+                   window_hw=tuple(cfg.window) if cfg.window else None, **kwargs)
 
     def __repr__(self) -> str:
         return (f"Detector({self.path.name}, {self.provider}, input {self.input_hw[0]}x{self.input_hw[1]}, "
@@ -384,38 +390,53 @@ class Detector:
         return out
 
     def _refine(self, images: Sequence[np.ndarray | None], out: list[list[Detection]]) -> None:
-        """Second pass: each grasper again in a native-resolution window around its box."""
-        wh, ww = self.input_hw
-        jobs = []  # (view, index in out[view], x0, y0)
+        """Second pass: each confident grasper again in a native-resolution window around its box."""
+        jobs = []  # (view, index in out[view], window centre x, y)
         for v, dets in enumerate(out):
-            fh, fw = images[v].shape[:2] if dets else (0, 0)
-            if fh < wh or fw < ww:
-                continue
             tools = [j for j, d in enumerate(dets) if d.cls == 0 and d.score >= self.refine_min_score]
             for j in sorted(tools, key=lambda j: -dets[j].score)[:self.refine_max_per_view]:
-                d = dets[j]
-                cx, cy = (d.box[0] + d.box[2]) / 2, (d.box[1] + d.box[3]) / 2
-                x0 = int(np.clip(round(cx - ww / 2), 0, fw - ww))
-                y0 = int(np.clip(round(cy - wh / 2), 0, fh - wh))
-                jobs.append((v, j, x0, y0))
-        if not jobs:
-            return
-        if self._windows.shape[0] < len(jobs):
-            self._windows = np.empty((len(jobs), 3, wh, ww), np.float32)
-        for slot, (v, _, x0, y0) in enumerate(jobs):
+                b = dets[j].box
+                jobs.append((v, j, (b[0] + b[2]) / 2, (b[1] + b[3]) / 2))
+        found = self.detect_windows(images, [(v, cx, cy) for v, _, cx, cy in jobs])
+        for (v, j, _, _), (x0, y0, dets) in zip(jobs, found):
+            cands = [d for d in dets if d.cls == 0]
+            if cands:
+                out[v][j] = _merge(out[v][j], cands, x0, y0, *self.window_hw[::-1], images[v].shape[:2])
+
+    def detect_windows(self, images: Sequence[np.ndarray | None],
+                       centres: Sequence[tuple[int, float, float]]) -> list[tuple[int, int, list[Detection]]]:
+        """Detections in native-resolution windows of ``window_hw``, all in one inference call.
+
+        centres: (view, x, y) per window, placed there and shifted to lie inside the frame.
+        Returns per window (x0, y0, detections in window pixels); a view with no usable
+        frame, or one smaller than the window, gives (0, 0, [])."""
+        wh, ww = self.window_hw
+        slots, result = [], [(0, 0, [])] * len(centres)
+        for i, (v, cx, cy) in enumerate(centres):
+            im = images[v] if 0 <= v < len(images) else None
+            if im is None or self._check(v, im) is not None or im.shape[0] < wh or im.shape[1] < ww:
+                continue
+            fh, fw = im.shape[:2]
+            x0 = int(np.clip(round(cx - ww / 2), 0, fw - ww))
+            y0 = int(np.clip(round(cy - wh / 2), 0, fh - wh))
+            slots.append((i, v, x0, y0))
+        if not slots:
+            return result
+        if self._windows.shape[0] < len(slots) or self._windows.shape[2:] != (wh, ww):
+            self._windows = np.empty((max(len(slots), self._windows.shape[0]), 3, wh, ww), np.float32)
+            self._bound = {k: b for k, b in self._bound.items() if k[0] != "windows"}
+        for slot, (_, v, x0, y0) in enumerate(slots):
             win = images[v][y0:y0 + wh, x0:x0 + ww]
             np.multiply(win[:, :, ::-1].transpose(2, 0, 1), np.float32(1 / 255.0),
                         out=self._windows[slot], casting="unsafe")
         try:
-            raw = self._infer(len(jobs), self._windows, "windows")
+            raw = self._infer(len(slots), self._windows, "windows")
         except Exception as exc:
             raise ModelError(f"{self.path}: inference on {self.provider} failed: {exc}") from exc
         ident = Letterbox((wh, ww), wh, ww, 0, 0)
-        for slot, (v, j, x0, y0) in enumerate(jobs):
-            first = out[v][j]
-            cands = [d for d in self._decode(raw[slot], ident) if d.cls == 0]
-            if cands:
-                out[v][j] = _merge(first, cands, x0, y0, ww, wh, images[v].shape[:2])
+        for slot, (i, _, x0, y0) in enumerate(slots):
+            result[i] = (x0, y0, self._decode(raw[slot], ident))
+        return result
 
     def _infer(self, n: int, source: np.ndarray | None = None, key: str = "frames") -> np.ndarray:
         """Raw output (n, 4 + nc + 3K, A) for the first n slots of the batch (or of ``source``)."""
@@ -495,13 +516,24 @@ class Detector:
 
 def _merge(first: Detection, cands: list[Detection], x0: int, y0: int, ww: int, wh: int,
            frame_hw: tuple[int, int], edge: float = 2.0) -> Detection:
-    """The first-pass grasper with what its window saw: the window's detection that
-    overlaps it most (window pixels, offset x0, y0) gives the keypoints inside the window
-    and the box sides not cut by it."""
-    box = first.box - (x0, y0, x0, y0)
-    ious = [_iou(box, c.box) for c in cands]
-    best = int(np.argmax(ious))
-    if ious[best] < 0.3:
+    """The first-pass grasper with what its window saw (window pixels, offset x0, y0).
+
+    The window's grasper is the one whose head (jaws, wrist) lies nearest the first
+    pass's, within half the first box's diagonal (a window may cut the box, so boxes
+    are not compared). It gives the keypoints inside the window and the box sides
+    not cut by it."""
+    ref = first.keypoints[:3] - (x0, y0)
+    gate = 0.5 * float(np.hypot(first.box[2] - first.box[0], first.box[3] - first.box[1])) + 4.0
+
+    def head_dist(c: Detection) -> float:
+        k = c.keypoints[:3]
+        same = np.linalg.norm(k - ref, axis=1)
+        swapped = np.linalg.norm(k[[1, 0, 2]] - ref, axis=1)
+        return float(min(same.mean(), swapped.mean()))   # the jaw tips are unordered
+
+    dist = [head_dist(c) for c in cands]
+    best = int(np.argmin(dist))
+    if dist[best] > gate:
         return first
     c = cands[best]
     fh, fw = frame_hw

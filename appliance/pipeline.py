@@ -112,6 +112,7 @@ class Pipeline:
         t1 = time.perf_counter()
         rec = self.reconstruct(dets, self.tracker.priors())           # reconstruct
         rec = self.tracker.update(rec, fs.capture_ns / 1e9)
+        self.detector.observe(rec)                                    # where to look next
         t2 = time.perf_counter()
         self.stats.time("detect", (t1 - t0) * 1e3)
         self.stats.time("reconstruct", (t2 - t1) * 1e3)

@@ -152,6 +152,9 @@ class OracleStage:
         truth = self.clip.truths[fs.sequence % len(self.clip.truths)]
         return self.oracle.detect_truth(truth, [f is not None for f in fs.frames])
 
+    def observe(self, rec) -> None:
+        """The oracle needs no guidance."""
+
 
 class ModelStage:
     """The ONNX pose model on the images of a frame set."""
@@ -163,6 +166,9 @@ class ModelStage:
     def detect_frameset(self, fs) -> list[list]:
         return self.detector.detect(fs.images())
 
+    def observe(self, rec) -> None:
+        """Every frame set is a full one: nothing to learn from the last."""
+
 
 def build_detector(cfg: ApplianceConfig, clip: Clip | None = None):
     if cfg.detector.type == "oracle":
@@ -172,4 +178,16 @@ def build_detector(cfg: ApplianceConfig, clip: Clip | None = None):
         return OracleStage(clip)
     from .detect import Detector
 
-    return ModelStage(Detector.from_config(cfg.detector, cfg.resolve))
+    det = Detector.from_config(cfg.detector, cfg.resolve, frame_hw=_frame_hw(cfg))
+    if cfg.detector.full_every > 1:
+        from .guided import GuidedStage
+
+        return GuidedStage(det, build_rig(cfg), cfg.detector.full_every, cfg.reconstruct.min_views)
+    return ModelStage(det)
+
+
+def _frame_hw(cfg: ApplianceConfig) -> tuple[int, int]:
+    if cfg.source.type == "fake":
+        return (cfg.sim.height, cfg.sim.width)
+    v = getattr(cfg.source, "v4l2", None)
+    return (v.height, v.width) if v is not None else (480, 640)

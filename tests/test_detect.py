@@ -308,19 +308,40 @@ def test_refine_merge_takes_the_window_inside_and_keeps_the_rest():
 
 
 def test_refine_runs_one_more_batch_and_maps_windows_back(fixed):
-    # The fixed model predicts the same in every window: its grasper, in window pixels, overlaps
-    # the first pass's (IoU 0.25 < 0.3 here), so the first pass stands; the pass ran (bound once).
+    # The fixed model predicts the same in every window: its grasper, in window pixels, is near
+    # the first pass's head, so its keypoints (offset by the window's corner) replace them.
     plain, refined = Detector(fixed), Detector(fixed, refine=True)
     frames = [_frame(seed=i) for i in range(3)]
     a, b = plain.detect(frames), refined.detect(frames)
     for va, vb in zip(a, b):
         assert [(d.cls, d.score) for d in va] == [(d.cls, d.score) for d in vb]
-        for x, y in zip(va, vb):
-            np.testing.assert_allclose(x.keypoints, y.keypoints)
+        # first grasper: box centre (320, 240) -> window 320x256 at (160, 112)
+        np.testing.assert_allclose(vb[0].keypoints, [[310, 232], [330, 232], [320, 252], [320, 212]])
+        np.testing.assert_allclose(vb[0].box, [270, 200, 370, 280])
+        np.testing.assert_allclose(va[0].keypoints, [_img_px(150, 120), _img_px(170, 120),
+                                                     _img_px(160, 140), _img_px(160, 100)])
+        for x, y in zip(va[1:], vb[1:]):
+            if x.cls == 1:                     # beans keep the first pass
+                np.testing.assert_allclose(x.keypoints, y.keypoints)
     assert ("windows", 6) in refined._bound and refined._windows.shape == (6, 3, 256, 320)
     assert "refine" in repr(refined) and "refine" not in repr(plain)
     # a frame smaller than the window is not refined (and does not fail)
-    assert len(refined.detect([_frame(200, 300)])[0]) == 4
+    small = _frame(200, 300)
+    np.testing.assert_allclose(refined.detect([small])[0][0].keypoints, plain.detect([small])[0][0].keypoints)
+
+
+def test_windows_are_placed_inside_the_frame_and_batched(fixed):
+    det = Detector(fixed, window_hw=(128, 160))
+    frame = _frame()
+    out = det.detect_windows([frame, None, frame], [(0, 10, 10), (1, 300, 200), (2, 630, 470), (0, 320, 240)])
+    assert [(x0, y0) for x0, y0, _ in out] == [(0, 0), (0, 0), (480, 352), (240, 176)]
+    assert out[1][2] == [] and len(out[0][2]) == 4 and det._windows.shape == (3, 3, 128, 160)
+    # window pixels: the fixed prediction, not rescaled
+    np.testing.assert_allclose(out[0][2][0].keypoints[0], [150, 120])
+    np.testing.assert_allclose(det._windows[1], frame[352:, 480:, ::-1].transpose(2, 0, 1) / 255.0, atol=1e-6)
+    with pytest.raises(ModelError, match="fixed input"):
+        Detector(fixed_output_model(Path(fixed).parent / "fx.onnx", ANCHORS, POSE_META,
+                                    input_dims=(1, 3, 256, 320)), window_hw=(128, 160))
 
 
 # -- the real model ----------------------------------------------------------------------------------

@@ -19,11 +19,24 @@ class Detector(Strict):
     threads: int = Field(2, ge=1, le=64)
     # second pass on a native-resolution window around each grasper (detect.py)
     refine: bool = True
+    # native-resolution window [H, W] of the refine pass and of tracking (multiples of 32; empty:
+    # the network input, 256x320, the size of the training crops)
+    window: list[int] = []
+    # a full-frame detection every N frame sets; between them only windows around where the
+    # tracked graspers project (guided.py). 1: every frame set is a full one.
+    full_every: int = Field(1, ge=1, le=30)
     # OKS per-keypoint constants k_i (paper eq. 7), per class: jaw, jaw, wrist, shaft for a
     # grasper; a bean's four slots all hold its centre, and a bean is ~15 px, so its k is wider
     # (k 0.1 of a 15 px bean: OKS 0.5 at ~1.8 px)
     oks_sigmas: dict[str, list[float]] = {"grasper": [0.025, 0.025, 0.025, 0.05],
                                           "bean": [0.1, 0.1, 0.1, 0.1]}
+
+    @field_validator("window")
+    @classmethod
+    def _window_hw(cls, v: list[int]) -> list[int]:
+        if v and (len(v) != 2 or any(x < 32 or x % 32 for x in v)):
+            raise ValueError(f"needs [height, width] in pixels, multiples of 32 (e.g. [160, 224]), got {v}")
+        return v
 
     @field_validator("oks_sigmas")
     @classmethod

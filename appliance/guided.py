@@ -1,0 +1,138 @@
+"""Detection guided by the tracker: the whole frame every N frame sets, windows between.
+
+On 2 CPU cores one full-frame pass over 5 views costs more than the frame budget.
+Between full passes (``detector.full_every``) only native-resolution windows of
+``detector.window`` run, one per tracked grasper per view, centred where its 3D
+keypoints from the last frame set project; all of them in one inference call.
+A window is cheaper than a letterboxed frame (160x224 is 44% of 256x320) and sees
+the grasper at full resolution, which is also what makes its keypoints precise.
+
+Beans move only when carried: between full passes each view keeps the beans of
+the last full pass, except inside the windows, where the window's beans replace
+them. A full pass comes early when tracking weakens: no grasper tracked after
+one was, or a grasper found in fewer than two views' windows.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .detect import Detection, Detector
+from .reconstruct import GRASPER, Reconstruction
+from .rig import Rig
+
+
+class GuidedStage:
+    """``detect_frameset(fs)`` -> V lists of Detection; ``observe(rec)`` after tracking."""
+
+    def __init__(self, detector: Detector, rig: Rig, full_every: int, min_views: int = 2,
+                 gate: float = 0.3):
+        self.detector = detector
+        self.provider = detector.provider
+        self.rig = rig
+        self.full_every = int(full_every)
+        self.min_views = int(min_views)
+        self.gate = float(gate)        # of the window's short side: how far a tool may have moved
+        self.full_passes = self.window_passes = 0
+        self._since_full: int | None = None       # None: no full pass yet
+        self._force_full = True
+        self._beans: list[list[Detection]] = [[] for _ in range(len(rig))]
+        self._heads: list[np.ndarray] = []        # per tool (V, 2) window centres, NaN = not in view
+        self._last_found: list[int] = []
+        self._sizes = np.array([c.size for c in rig.cameras], float)   # (V, 2) width, height
+
+    # -- the schedule ----------------------------------------------------------------------------
+    def _due_full(self) -> bool:
+        return (self._force_full or self._since_full is None or not self._heads
+                or self._since_full + 1 >= self.full_every)
+
+    def detect_frameset(self, fs) -> list[list[Detection]]:
+        images = fs.images()
+        if self._due_full():
+            dets = self.detector.detect(images)
+            self._beans = [[d for d in v if d.cls != GRASPER] for v in dets]
+            self._since_full, self._force_full = 0, False
+            self.full_passes += 1
+            return dets
+        self._since_full += 1
+        self.window_passes += 1
+        return self._windows(images)
+
+    def _windows(self, images) -> list[list[Detection]]:
+        jobs = [(t, v, float(c[0]), float(c[1])) for t, head in enumerate(self._heads)
+                for v, c in enumerate(head) if np.isfinite(c).all() and images[v] is not None]
+        found = self.detector.detect_windows(images, [(v, x, y) for _, v, x, y in jobs])
+        wh, ww = self.detector.window_hw
+        out: list[list[Detection]] = [[] if im is None else list(self._beans[v]) for v, im in enumerate(images)]
+        seen = [0] * len(self._heads)
+        for (t, v, cx, cy), (x0, y0, dets) in zip(jobs, found):
+            fh, fw = images[v].shape[:2]
+            # the grasper whose head is nearest where this tool's was (two tools' windows may
+            # overlap), and near enough: a window that finds its tool elsewhere has lost it
+            tools = [(np.hypot(*(_head_centre(d) + (x0, y0) - (cx, cy))), i)
+                     for i, d in enumerate(dets) if d.cls == GRASPER]
+            if tools and min(tools)[0] <= self.gate * min(ww, wh):
+                out[v].append(_to_frame(dets[min(tools)[1]], x0, y0, ww, wh, fw, fh))
+                seen[t] += 1
+            beans = [_to_frame(d, x0, y0, ww, wh, fw, fh) for d in dets if d.cls != GRASPER]
+            if beans:  # the window's beans replace the held ones inside it
+                out[v] = [d for d in out[v] if d.cls == GRASPER or not _inside(d, x0, y0, ww, wh)] + beans
+        # drop duplicates of one tool found in two windows of a view: keep the higher score
+        for v in range(len(out)):
+            out[v] = _dedupe_tools(out[v])
+        self._last_found = seen
+        if any(n < self.min_views for n in seen):
+            self._force_full = True
+        return out
+
+    # -- where to look next ----------------------------------------------------------------------
+    def observe(self, rec: Reconstruction) -> None:
+        """Place next frame set's windows from this one's (tracked) tools."""
+        heads = []
+        for tool in rec.tools:
+            X = tool.keypoints_mm[np.isfinite(tool.keypoints_mm).all(axis=1)]
+            if len(X) == 0:
+                continue
+            uv = self.rig.project(X)                        # (V, n, 2)
+            lo, hi = uv.min(axis=1), uv.max(axis=1)
+            centre = (lo + hi) / 2                          # the head box's centre per view
+            wh = self._sizes
+            off = (centre < 0).any(axis=1) | (centre >= wh).any(axis=1)
+            centre[off] = np.nan
+            heads.append(centre)
+        if len(heads) < len(self._heads) or (self._heads and not heads):
+            self._force_full = True                         # a tool was lost: look everywhere
+        self._heads = heads
+
+
+def _to_frame(d: Detection, x0: int, y0: int, ww: int, wh: int, fw: int, fh: int,
+              edge: float = 2.0) -> Detection:
+    """A window's detection in frame pixels; keypoints clipped at a window edge that is not the
+    frame's (the point lies beyond the window) get confidence 0."""
+    k = d.keypoints
+    cut = ((k[:, 0] <= edge) & (x0 > 0)) | ((k[:, 1] <= edge) & (y0 > 0)) | \
+        ((k[:, 0] >= ww - edge) & (x0 + ww < fw)) | ((k[:, 1] >= wh - edge) & (y0 + wh < fh))
+    box = d.box + (x0, y0, x0, y0)
+    kp = k + (x0, y0)
+    conf = np.where(cut, 0.0, d.kpt_conf)
+    for a in (box, kp, conf):
+        a.setflags(write=False)
+    return Detection(d.cls, d.score, box, kp, conf)
+
+
+def _head_centre(d: Detection) -> np.ndarray:
+    """Centre of the box around the keypoints: where ``observe`` centres a window."""
+    return (d.keypoints.min(axis=0) + d.keypoints.max(axis=0)) / 2
+
+
+def _inside(d: Detection, x0: int, y0: int, ww: int, wh: int) -> bool:
+    cx, cy = (d.box[0] + d.box[2]) / 2, (d.box[1] + d.box[3]) / 2
+    return x0 <= cx < x0 + ww and y0 <= cy < y0 + wh
+
+
+def _dedupe_tools(dets: list[Detection], radius_px: float = 8.0) -> list[Detection]:
+    tools = sorted((d for d in dets if d.cls == GRASPER), key=lambda d: -d.score)
+    kept: list[Detection] = []
+    for d in tools:
+        if all(np.linalg.norm(d.keypoints[2] - k.keypoints[2]) > radius_px for k in kept):
+            kept.append(d)
+    return kept + [d for d in dets if d.cls != GRASPER]
