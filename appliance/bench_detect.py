@@ -59,15 +59,27 @@ def _stock(model: Path, ims, input_hw, conf: float, iou: float):
 
 def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int = 2, warmup: int = 10,
           conf: float = 0.35, iou: float = 0.6, stock: bool = True, ablation: bool = False,
-          block: int = 30) -> dict:
-    """Median and p99 per frame set for ours (with a stage breakdown) and, if available, the stock predictor."""
+          block: int = 30, window_hw: tuple[int, int] | None = None, full_every: int = 1) -> dict:
+    """Median and p99 per frame set for ours (with a stage breakdown) and, if available, the stock predictor.
+
+    Also ours with the refine pass, and the window pass of tracker-guided detection
+    alone: one window per view (one grasper in the box) where the full pass found it."""
     from .detect import Detector
 
     ims = load_views(data, views)
     det = Detector(model, threads=threads, conf_threshold=conf, iou_threshold=iou)
-    runs = {"ours": det.detect}
+    refined = Detector(model, threads=threads, conf_threshold=conf, iou_threshold=iou, refine=True,
+                       window_hw=window_hw)
+    centres = []
+    for v, dets in enumerate(det.detect(ims)):
+        tools = sorted((d for d in dets if d.cls == 0), key=lambda d: -d.score)
+        b = tools[0].box if tools else (0, 0, ims[v].shape[1], ims[v].shape[0])
+        centres.append((v, (b[0] + b[2]) / 2, (b[1] + b[3]) / 2))
+    runs = {"ours": det.detect, "ours_refine": refined.detect,
+            "windows": lambda frames: refined.detect_windows(frames, centres)}
     result: dict = {"model": str(model), "views": views, "frame": list(ims[0].shape[:2]),
-                    "input": list(det.input_hw), "threads": threads, "provider": det.provider,
+                    "input": list(det.input_hw), "window": list(refined.window_hw), "full_every": full_every,
+                    "threads": threads, "provider": det.provider,
                     "cpu_count": os.cpu_count(), "load_avg_1m_before": os.getloadavg()[0]}
     if stock:
         fn, why = _stock(model, ims, det.input_hw, conf, iou)
@@ -131,8 +143,13 @@ def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int
         result[name] = _stats(ms, cpu[name])
     result["ours_stages_median_ms"] = {k: float(np.median(v)) for k, v in stages.items()}
     result["detections_per_set"] = sum(len(v) for v in det.detect(ims))
+    # tracker-guided: one full pass (with refine) every full_every frame sets, windows between
+    n = max(1, full_every)
+    result["guided_mean_ms"] = (result["ours_refine"]["median_ms"]
+                                + (n - 1) * result["windows"]["median_ms"]) / n
     if "stock" in times:
         result["speedup_median"] = result["stock"]["median_ms"] / result["ours"]["median_ms"]
+        result["speedup_guided"] = result["stock"]["median_ms"] / result["guided_mean_ms"]
     result["load_avg_1m_after"] = os.getloadavg()[0]
     return result
 
@@ -141,7 +158,8 @@ def report(r: dict) -> str:
     lines = [f"detector bench: {r['views']} views of {r['frame'][1]}x{r['frame'][0]} -> input "
              f"{r['input'][0]}x{r['input'][1]}, {r['provider']}, {r['threads']} threads, "
              f"{r['cpu_count']} CPUs, load {r['load_avg_1m_before']:.1f}", f"{'':<14}{'median':>9}{'p99':>9}{'CPU':>9}  ms per frame set (CPU: process time, all threads)"]
-    for name in ("ours", "stock", "ours_square", "ours_per_view", "ours_spinning", "two_sessions"):
+    for name in ("ours", "ours_refine", "windows", "stock", "ours_square", "ours_per_view", "ours_spinning",
+                 "two_sessions"):
         v = r.get(name)
         if isinstance(v, dict):
             lines.append(f"{name:<14}{v['median_ms']:9.1f}{v['p99_ms']:9.1f}{v['cpu_median_ms']:9.1f}")
@@ -150,8 +168,13 @@ def report(r: dict) -> str:
     s = r["ours_stages_median_ms"]
     lines.append(f"ours by stage (median): letterbox {s['letterbox']:.1f}, inference {s['inference']:.1f}, "
                  f"decode {s['decode']:.1f} ms")
+    w = r["window"]
+    lines.append(f"refine and windows: {w[0]}x{w[1]} native-resolution windows, one per view; guided "
+                 f"(a full pass with refine every {r['full_every']} frame sets, windows between): "
+                 f"{r['guided_mean_ms']:.1f} ms per frame set on average")
     if "speedup_median" in r:
-        lines.append(f"ours is {r['speedup_median']:.2f}x faster than the stock predictor (median)")
+        lines.append(f"ours is {r['speedup_median']:.2f}x faster than the stock predictor (median); "
+                     f"guided {r['speedup_guided']:.2f}x")
     return "\n".join(lines)
 
 
@@ -162,7 +185,8 @@ def cmd_bench_detector(args) -> int:
     model = Path(args.model) if args.model else cfg.resolve(cfg.detector.model)
     r = bench(model, Path(args.data), sets=args.sets, views=args.views, threads=args.threads or cfg.detector.threads,
               conf=cfg.detector.conf_threshold, iou=cfg.detector.iou_threshold, stock=not args.no_stock,
-              ablation=args.ablation)
+              ablation=args.ablation, window_hw=tuple(cfg.detector.window) or None,
+              full_every=cfg.detector.full_every)
     print(report(r))
     if args.out:
         Path(args.out).write_text(json.dumps(r, indent=1) + "\n")

@@ -111,6 +111,34 @@ def _score(rig, views, tools, beans, threshold_px):
     return out
 
 
+def _daemon_detection(cfg, clip, rig):
+    """Frame set i -> detections, as the daemon makes them: the configured stage (full passes,
+    or tracker-guided windows placed from the tracked reconstruction on the rig it believes)."""
+    import cv2
+
+    from .runtime import build_detector
+    from .track import Tracker
+
+    stage = build_detector(cfg.model_copy(update={"detector": cfg.detector.model_copy(update={"type": "onnx"})}),
+                           rig=rig)
+    r = cfg.reconstruct
+    rec = Reconstructor(rig, r.reject_threshold_px, r.min_views, r.association_threshold_px,
+                        cfg.detector.kpt_conf_threshold)
+    tracker = Tracker(r.smoothing, r.one_euro_min_cutoff_hz, r.one_euro_beta, r.hold_ms)
+
+    class Frames:
+        def __init__(self, i):
+            self.images = lambda: [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR)
+                                   for j in clip.jpegs[i]]
+
+    def detect(i):
+        dets = stage.detect_frameset(Frames(i))
+        stage.observe(tracker.update(rec(dets, tracker.priors()), i / clip.fps))
+        return dets
+
+    return detect
+
+
 def evaluate(config: str | None, frames: int, detector: str, noise_px: float, perturb_deg: float,
              perturb_mm: float, threshold_px: float, seed: int = 0, progress=print) -> dict:
     from .runtime import build_rig, render_clip
@@ -127,15 +155,9 @@ def evaluate(config: str | None, frames: int, detector: str, noise_px: float, pe
 
         oracle = OracleDetector(noise_px, seed)
         detect = lambda i: oracle.detect_truth(clip.truths[i])  # noqa: E731
-    else:
-        import cv2
-
-        from .detect import Detector
-
-        det = Detector.from_config(cfg.detector, cfg.resolve)
-        detect = lambda i: det.detect([cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR)  # noqa: E731
-                                       for j in clip.jpegs[i]])
     rig = perturb(true_rig, perturb_deg, perturb_mm, seed) if (perturb_deg or perturb_mm) else true_rig
+    if detector != "oracle":
+        detect = _daemon_detection(cfg, clip, rig)
     tools, beans = _collect(rig, clip, detect, cfg.detector.kpt_conf_threshold)
     t1 = time.perf_counter()
     V = len(rig)

@@ -66,7 +66,7 @@ class Pipeline:
         if source is None:
             source, clip = build_source(cfg, clip, realtime=realtime)
         self.source, self.clip = source, clip
-        self.detector = build_detector(cfg, clip)
+        self.detector = build_detector(cfg, clip, self.rig)
         r = cfg.reconstruct
         self.reconstruct = Reconstructor(self.rig, r.reject_threshold_px, r.min_views,
                                          r.association_threshold_px, cfg.detector.kpt_conf_threshold)

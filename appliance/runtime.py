@@ -170,7 +170,9 @@ class ModelStage:
         """Every frame set is a full one: nothing to learn from the last."""
 
 
-def build_detector(cfg: ApplianceConfig, clip: Clip | None = None):
+def build_detector(cfg: ApplianceConfig, clip: Clip | None = None, rig: Rig | None = None):
+    """The detect stage: oracle, the model on every frame set, or tracker-guided (``rig``: the
+    calibration the reconstruction uses, default the config's)."""
     if cfg.detector.type == "oracle":
         if clip is None:
             raise ConfigError("detector.type = \"oracle\" needs source.type = \"fake\" (it reads the "
@@ -182,7 +184,7 @@ def build_detector(cfg: ApplianceConfig, clip: Clip | None = None):
     if cfg.detector.full_every > 1:
         from .guided import GuidedStage
 
-        return GuidedStage(det, build_rig(cfg), cfg.detector.full_every, cfg.reconstruct.min_views)
+        return GuidedStage(det, rig or build_rig(cfg), cfg.detector.full_every, cfg.reconstruct.min_views)
     return ModelStage(det)
 
 

@@ -428,3 +428,15 @@ def test_real_model_bad_frames_never_raise(real):
     out = real.detect([np.zeros((480, 640, 3), np.float64), np.zeros((480, 640), np.uint8), None, frames[0],
                        frames[0][:, :, :2], frames[0][::2, ::2]])
     assert out[:3] == [[], [], []] and out[4] == [] and isinstance(out[3], list) and isinstance(out[5], list)
+
+
+def test_bench_detector_times_every_mode(fixed):
+    from appliance.bench_detect import bench, report
+
+    r = bench(fixed, _dataset(), sets=4, warmup=1, stock=False, block=2, window_hw=(128, 160), full_every=4)
+    for name in ("ours", "ours_refine", "windows"):
+        assert r[name]["n"] == 4 and r[name]["median_ms"] > 0
+    assert r["window"] == [128, 160]
+    assert r["guided_mean_ms"] == pytest.approx((r["ours_refine"]["median_ms"] + 3 * r["windows"]["median_ms"]) / 4)
+    text = report(r)
+    assert "128x160 native-resolution windows" in text and "every 4 frame sets" in text

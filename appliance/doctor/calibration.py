@@ -1,0 +1,128 @@
+"""The calibration checks: is there a rig that matches the cameras (names, order, image size),
+how old it is, and the reprojection error of the current detections through it (a camera that
+moved since calibration shows up there).
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from ..config import ApplianceConfig
+from .checks import BPE_FAIL_PX, BPE_WARN_PX, FAIL, PASS, SKIP, WARN, Capture, Check
+
+
+def _calibration(cfg: ApplianceConfig, infos: list, cap: Capture | None):
+    """(checks, rig or None): present, matching the cameras, its age."""
+    from ..errors import CalibrationError
+    from ..rig import load_rig
+    from ..runtime import build_rig
+
+    file = cfg.calibration.file
+    recal = "run `appliance calibrate` and point calibration.file at the rig TOML"
+    if not file and cfg.source.type == "v4l2":
+        return [Check("calibration", FAIL, "calibration.file is empty: the simulator's rig does not "
+                      "describe real cameras", recal),
+                Check("calibration.age", SKIP, "no calibration")], None
+    path = cfg.resolve(file) if file else None
+    try:
+        rig = load_rig(path) if path else build_rig(cfg)
+    except CalibrationError as exc:
+        return [Check("calibration", FAIL, str(exc), recal),
+                Check("calibration.age", SKIP, "no calibration")], None
+    where = str(path) if path else "the simulator's exact rig (calibration.file empty)"
+    checks = []
+    names = [c.name for c in infos]
+    sizes = {c.name: (c.width, c.height) for c in infos}
+    for fs in (cap.samples if cap else []):     # what the frames really are beats what the source says
+        for f in fs.frames:
+            if f is not None:
+                sizes[f.camera] = (f.image.shape[1], f.image.shape[0])
+    data = {"file": str(path) if path else "", "cameras": rig.names}
+    if not infos:
+        checks.append(Check("calibration", WARN, f"{where}: {len(rig)} cameras; no cameras to compare",
+                            "fix the cameras first", data))
+    elif set(rig.names) != set(names):
+        checks.append(Check("calibration", FAIL, f"{where} has cameras {rig.names}, the source has {names}",
+                            "calibrate these cameras with `appliance calibrate`, or name the cameras in "
+                            "the config as in the rig", data))
+    elif rig.names != names:
+        checks.append(Check("calibration", FAIL, f"{where} lists the cameras in another order "
+                            f"({rig.names}) than the source ({names})",
+                            "list the cameras in the config in the rig's order", data))
+    else:
+        wrong = [f"{n} is {sizes[n][0]}x{sizes[n][1]}, calibrated at {rig[n].size[0]}x{rig[n].size[1]}"
+                 for n in names if tuple(sizes[n]) != tuple(rig[n].size)]
+        if wrong:
+            checks.append(Check("calibration", FAIL, f"{where}: " + "; ".join(wrong),
+                                "set the capture size to the calibrated one, or calibrate at this size",
+                                data))
+        else:
+            checks.append(Check("calibration", PASS, f"{where}: {len(rig)} cameras match "
+                                f"({names[0]}...{names[-1]}, {sizes[names[0]][0]}x{sizes[names[0]][1]})",
+                                data=data))
+    checks.append(_age(cfg, path))
+    return checks, (rig if checks[0].status == PASS else None)
+
+
+def _age(cfg: ApplianceConfig, path: Path | None) -> Check:
+    if path is None:
+        return Check("calibration.age", PASS, "the simulator's rig does not age")
+    days = (time.time() - path.stat().st_mtime) / 86400
+    limit = cfg.calibration.max_age_days
+    data = {"days": round(days, 1), "max_age_days": limit}
+    if days > limit:
+        return Check("calibration.age", WARN, f"calibrated {days:.0f} days ago (file date), more than "
+                     f"calibration.max_age_days = {limit:g}",
+                     "recalibrate with `appliance calibrate` (or check it: the BPE line)", data)
+    return Check("calibration.age", PASS, f"{days:.0f} days old (limit {limit:g})", data=data)
+
+
+def _bpe(cfg: ApplianceConfig, rig, stage, note: str, cap: Capture | None) -> Check:
+    """The reprojection error of the current detections: a moved camera shows up here.
+
+    Measured with every associated view kept (no rejection, a wide association
+    gate): the pipeline's robust triangulation drops a view that disagrees by
+    more than reject_threshold_px, which hides a drifted rig behind a low BPE
+    and objects split in two. The pipeline's own figure is in the detail.
+    """
+    from ..reconstruct import Reconstructor
+
+    if rig is None:
+        return Check("calibration.bpe", SKIP, "no usable calibration")
+    if stage is None:
+        return Check("calibration.bpe", SKIP, f"no detector: {note}")
+    if cap is None or not cap.samples:
+        return Check("calibration.bpe", SKIP, "no frames")
+    r = cfg.reconstruct
+    strict = Reconstructor(rig, reject_threshold_px=1e6, min_views=r.min_views,
+                           association_threshold_px=4 * r.association_threshold_px,
+                           kpt_conf_threshold=cfg.detector.kpt_conf_threshold)
+    live = Reconstructor(rig, r.reject_threshold_px, r.min_views, r.association_threshold_px,
+                         cfg.detector.kpt_conf_threshold)
+    total = n = live_total = live_n = detections = 0
+    for fs in cap.samples:
+        dets = stage.detect_frameset(fs)
+        detections += sum(len(d or []) for d in dets)
+        a, b = strict(dets), live(dets)
+        if a.bpe_count:
+            total, n = total + a.bpe_px * a.bpe_count, n + a.bpe_count
+        if b.bpe_count:
+            live_total, live_n = live_total + b.bpe_px * b.bpe_count, live_n + b.bpe_count
+    by = f" ({note})" if note else ""
+    if not n:
+        return Check("calibration.bpe", WARN, f"nothing reconstructed in {len(cap.samples)} frame sets "
+                     f"({detections} detections){by}",
+                     "put a grasper or beans where two cameras see them and run again")
+    bpe = total / n
+    data = {"bpe_px": round(bpe, 3), "observations": n,
+            "pipeline_bpe_px": round(live_total / live_n, 3) if live_n else None}
+    detail = (f"{bpe:.1f} px reprojection error over {n} observations in {len(cap.samples)} frame sets"
+              f"{by}; the pipeline, dropping views over {r.reject_threshold_px:g} px, would report "
+              f"{live_total / live_n if live_n else float('nan'):.1f} px")
+    if bpe > BPE_FAIL_PX:
+        return Check("calibration.bpe", FAIL, f"drifted rig: {detail}",
+                     "recalibrate with `appliance calibrate` (a camera moved since calibration)", data)
+    if bpe > BPE_WARN_PX:
+        return Check("calibration.bpe", WARN, detail,
+                     "recalibrate soon with `appliance calibrate` (the rig is drifting)", data)
+    return Check("calibration.bpe", PASS, detail, data=data)
