@@ -32,6 +32,7 @@ class GuidedStage:
         self.full_every = int(full_every)
         self.min_views = int(min_views)
         self.gate = float(gate)        # of the window's short side: how far a tool may have moved
+        self.merge = 0.15              # of the window's short side: two heads closer are one tool
         self.full_passes = self.window_passes = 0
         self._since_full: int | None = None       # None: no full pass yet
         self._force_full = True
@@ -76,9 +77,10 @@ class GuidedStage:
             beans = [_to_frame(d, x0, y0, ww, wh, fw, fh) for d in dets if d.cls != GRASPER]
             if beans:  # the window's beans replace the held ones inside it
                 out[v] = [d for d in out[v] if d.cls == GRASPER or not _inside(d, x0, y0, ww, wh)] + beans
-        # drop duplicates of one tool found in two windows of a view: keep the higher score
+        # one grasper found by two tools' windows (they overlap) is one grasper: keep the higher score
+        radius = self.merge * min(ww, wh)
         for v in range(len(out)):
-            out[v] = _dedupe_tools(out[v])
+            out[v] = _dedupe_tools(out[v], radius)
         self._last_found = seen
         if any(n < self.min_views for n in seen):
             self._force_full = True
@@ -98,10 +100,21 @@ class GuidedStage:
             wh = self._sizes
             off = (centre < 0).any(axis=1) | (centre >= wh).any(axis=1)
             centre[off] = np.nan
-            heads.append(centre)
+            if not any(self._same_tool(centre, h) for h in heads):
+                heads.append(centre)
         if len(heads) < len(self._heads) or (self._heads and not heads):
             self._force_full = True                         # a tool was lost: look everywhere
         self._heads = heads
+
+
+    def _same_tool(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """Two tracked tools whose heads project within the merge radius in most common views
+        are one tool tracked twice: one set of windows is enough."""
+        both = np.isfinite(a).all(axis=1) & np.isfinite(b).all(axis=1)
+        if not both.any():
+            return False
+        close = np.linalg.norm(a[both] - b[both], axis=1) <= self.merge * min(self.detector.window_hw)
+        return close.mean() >= 0.5
 
 
 def _to_frame(d: Detection, x0: int, y0: int, ww: int, wh: int, fw: int, fh: int,
@@ -129,10 +142,10 @@ def _inside(d: Detection, x0: int, y0: int, ww: int, wh: int) -> bool:
     return x0 <= cx < x0 + ww and y0 <= cy < y0 + wh
 
 
-def _dedupe_tools(dets: list[Detection], radius_px: float = 8.0) -> list[Detection]:
+def _dedupe_tools(dets: list[Detection], radius_px: float) -> list[Detection]:
     tools = sorted((d for d in dets if d.cls == GRASPER), key=lambda d: -d.score)
     kept: list[Detection] = []
     for d in tools:
-        if all(np.linalg.norm(d.keypoints[2] - k.keypoints[2]) > radius_px for k in kept):
+        if all(np.linalg.norm(_head_centre(d) - _head_centre(k)) > radius_px for k in kept):
             kept.append(d)
     return kept + [d for d in dets if d.cls != GRASPER]

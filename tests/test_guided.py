@@ -105,3 +105,44 @@ def test_missing_view_gets_nothing(fixed, rig):
     images[2] = None
     out = st.detect_frameset(fs)
     assert st.window_passes == 1 and out[2] == [] and all(out[v] for v in (0, 1, 3, 4))
+
+
+# -- the shipped model on the fake array's clip -------------------------------------------------------
+def test_guided_matches_full_passes_on_the_simulated_clip():
+    import cv2
+
+    from appliance.config import load_config
+    from appliance.runtime import build_detector, build_rig, render_clip
+    from appliance.reconstruct import Reconstructor
+    from appliance.track import Tracker
+
+    from test_detect import SHIPPED
+
+    if not SHIPPED.is_file():
+        pytest.skip(f"no shipped model at {SHIPPED}")
+    cfg = load_config(None)
+    clip = render_clip(cfg, frames=40)
+    rig = build_rig(cfg)
+    images = [[cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in s] for s in clip.jpegs]
+    results = {}
+    for full_every in (1, 4):
+        d = cfg.detector.model_copy(update={"full_every": full_every, "window": [160, 224]})
+        stage = build_detector(cfg.model_copy(update={"detector": d}), clip, rig)
+        rec, tracker = Reconstructor(rig), Tracker()
+        wrist, tools = [], []
+        for i, ims in enumerate(images):
+            r = tracker.update(rec(stage.detect_frameset(SimpleNamespace(images=lambda ims=ims: ims)),
+                                   tracker.priors()), i / clip.fps)
+            stage.observe(r)
+            tools.append(len(r.tools))
+            gt = clip.truths[i].keypoints_3d
+            for t in r.tools:
+                wrist.append(min(np.linalg.norm(t.keypoints_mm[2] - g[2]) for g in gt))
+        results[full_every] = (np.nanmedian(wrist), np.mean(tools), stage)
+    (full_err, full_tools, _), (g_err, g_tools, g) = results[1], results[4]
+    print(f"full passes: wrist {full_err:.1f} mm, {full_tools:.2f} tools; guided ({g.full_passes} full, "
+          f"{g.window_passes} windows): wrist {g_err:.1f} mm, {g_tools:.2f} tools")
+    assert g.window_passes >= len(images) // 2, (g.full_passes, g.window_passes)
+    # one grasper in the clip: windows must not breed phantom tools, nor lose accuracy
+    assert g_tools <= max(1.2, full_tools + 0.1), (g_tools, full_tools)
+    assert g_err <= 1.25 * full_err + 0.5, (g_err, full_err)
