@@ -402,6 +402,15 @@ class Detector:
             cands = [d for d in dets if d.cls == 0]
             if cands:
                 out[v][j] = _merge(out[v][j], cands, x0, y0, *self.window_hw[::-1], images[v].shape[:2])
+        # two first-pass boxes of one grasper (one over its head, one over more of the tool) come
+        # out of their windows as one: NMS once more
+        for v in {v for v, *_ in jobs}:
+            tools = [d for d in out[v] if d.cls == 0]
+            if len(tools) > 1:
+                keep = nms(np.array([d.box for d in tools]), np.array([d.score for d in tools]),
+                           self.iou_threshold, self.max_det)
+                kept = {id(tools[i]) for i in keep}
+                out[v] = [d for d in out[v] if d.cls != 0 or id(d) in kept]
 
     def detect_windows(self, images: Sequence[np.ndarray | None],
                        centres: Sequence[tuple[int, float, float]]) -> list[tuple[int, int, list[Detection]]]:
