@@ -28,9 +28,18 @@ bench: setup
 clean:
 	rm -rf .venv .venv-train .pytest_cache
 
-# The shipped model, reproducibly (about 2 h on this 2-core machine; see models/README.md).
+# The shipped model, reproducibly (about 4.5 h on this 2-core machine; see models/README.md).
+# Stages 1-2 trained on whole-tool boxes; stages 3-4 on head boxes plus native-resolution
+# windows around the heads (what the refine pass and the guided windows see).
 model: train-env
 	.venv-train/bin/appliance dataset synth --out runs/dataset --images 3000 --seed 0
 	.venv-train/bin/appliance train --data runs/dataset --run runs/train-t --hours 1.5 --scale t
 	.venv-train/bin/appliance train --data runs/dataset --run runs/train-head --hours 0.45 \
-	    --init runs/train-t/train/weights/best.pt --lr0 0.004 --export models/easyvis-pose.onnx
+	    --init runs/train-t/train/weights/best.pt --lr0 0.004
+	.venv-train/bin/appliance dataset relabel --src runs/dataset --out runs/dataset-h2
+	.venv-train/bin/appliance dataset crops --data runs/dataset-h2 --images 2000 --seed 0
+	.venv-train/bin/appliance train --data runs/dataset-h2 --run runs/train-m5 --epochs 2 --hours 0 \
+	    --init runs/train-head/train/weights/best.pt --lr0 0.005
+	.venv-train/bin/appliance dataset crops --data runs/dataset-h2 --images 1500 --seed 7
+	.venv-train/bin/appliance train --data runs/dataset-h2 --run runs/train-m6 --hours 1.65 \
+	    --init runs/train-m5/train/weights/last.pt --lr0 0.004 --export models/easyvis-pose.onnx

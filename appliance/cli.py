@@ -70,7 +70,8 @@ def cmd_dataset_relabel(args) -> int:
 def cmd_dataset_crops(args) -> int:
     from .dataset import head_crops
 
-    print(f"wrote {args.data}: {head_crops(Path(args.data), max_images=args.images, seed=args.seed)}")
+    size = tuple(args.size) if args.size else (320, 256)
+    print(f"wrote {args.data}: {head_crops(Path(args.data), size=size, max_images=args.images, seed=args.seed)}")
     return 0
 
 
@@ -141,6 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
     dc = dsub.add_parser("crops", help="add native-resolution windows around grasper heads (for the refine pass)")
     dc.add_argument("--data", required=True, help="dataset folder (its train split gets the crops)")
     dc.add_argument("--images", type=int, default=None, help="at most this many crops")
+    dc.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="window size (default 320 256)")
     dc.add_argument("--seed", type=int, default=0)
     dc.set_defaults(func=cmd_dataset_crops)
 

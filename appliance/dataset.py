@@ -327,11 +327,14 @@ def head_crops(data: Path, size: tuple[int, int] = (320, 256), max_images: int |
     The detector's refine pass runs the model on such windows cut from the full
     frame (no downscaling), so it must see tools at that scale, twice the size
     they have in a letterboxed 640x480 frame. Written next to the originals as
-    ``crop_<stem>.jpg``; the window's offset from the head is random."""
+    ``crop<seed>_<stem>.jpg`` (``crop_`` for seed 0); the window's offset from the head is random.
+    Only the 320x256 default matches what training sees at native scale: Ultralytics
+    resizes every image to the long side of imgsz (320), so a smaller crop would be
+    enlarged."""
     data = Path(data)
     rng = np.random.default_rng(seed)
     cw, ch = size
-    labels = sorted(p for p in (data / "labels" / split).glob("*.txt") if not p.name.startswith("crop_"))
+    labels = sorted(p for p in (data / "labels" / split).glob("*.txt") if not p.name.startswith("crop"))
     rng.shuffle(labels)
     n = 0
     for lab in labels:
@@ -355,7 +358,7 @@ def head_crops(data: Path, size: tuple[int, int] = (320, 256), max_images: int |
         kept = crop_instances(insts, x0, y0, cw, ch)
         if not any(i.cls == 0 for i in kept):
             continue
-        stem = f"crop_{lab.stem}"
+        stem = f"crop{seed or ''}_{lab.stem}"     # another seed: other windows beside these
         cv2.imwrite(str(data / "images" / split / f"{stem}.jpg"), img[y0:y0 + ch, x0:x0 + cw],
                     [cv2.IMWRITE_JPEG_QUALITY, 93])
         (data / "labels" / split / f"{stem}.txt").write_text("\n".join(label_lines(kept, cw, ch)) + "\n")

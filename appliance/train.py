@@ -79,7 +79,7 @@ def train(data: Path, run: Path, hours: float = 1.5, epochs: int = 100, imgsz: i
     else:
         model = YOLO(str(init), task="pose") if init else YOLO(str(model_yaml(run, scale)), task="pose")
         extra = {} if lr0 is None else {"lr0": lr0, "warmup_epochs": 0}
-        model.train(data=str(data / "data.yaml"), epochs=epochs, time=hours, imgsz=imgsz,
+        model.train(data=str(data / "data.yaml"), epochs=epochs, time=hours or None, imgsz=imgsz,
                     batch=batch, workers=workers, device="cpu", project=str(run), name="train",
                     exist_ok=True, plots=False, amp=False, seed=seed, deterministic=False,
                     cache="ram", patience=1000, verbose=True, **extra)
