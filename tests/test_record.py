@@ -108,7 +108,7 @@ def test_replay_config_runs_the_pipeline(session, monkeypatch):
     cfg = load_config(rec.replay_config)
     assert cfg.source.type == "replay" and cfg.resolve(cfg.source.replay.path) == rec.directory
     assert cfg.resolve(cfg.calibration.file) == rec.directory / "calibration.toml"
-    monkeypatch.setattr(pipeline_mod, "build_detector", lambda cfg, clip_: OracleStage(clip))
+    monkeypatch.setattr(pipeline_mod, "build_detector", lambda cfg, clip_, rig=None: OracleStage(clip))
     pipe = pipeline_mod.Pipeline(cfg, realtime=False)
     pipe.run(duration_s=10.0)               # ends when the recording does
     snap = pipe.status().model_dump()
