@@ -175,7 +175,11 @@ class Pipeline:
             self.novel.set_viewpoint(msg.name, msg.eye, msg.target, msg.fov_deg)
 
     def status(self) -> StatsMessage:
-        return StatsMessage(**self.stats.snapshot(self.cfg.box, getattr(self.detector, "provider", "")))
+        snap = self.stats.snapshot(self.cfg.box, getattr(self.detector, "provider", ""))
+        passes = {k: getattr(self.detector, f"{k}_passes") for k in ("full", "window")
+                  if hasattr(self.detector, f"{k}_passes")}
+        return StatsMessage(**snap, detector_passes={("windows" if k == "window" else k): v
+                                                     for k, v in passes.items()})
 
     # -- the loop ----------------------------------------------------------------
     def run(self, duration_s: float | None = None, on_second=None) -> None:

@@ -162,8 +162,10 @@ class ModelStage:
     def __init__(self, detector):
         self.detector = detector
         self.provider = getattr(detector, "provider", "")
+        self.full_passes = 0
 
     def detect_frameset(self, fs) -> list[list]:
+        self.full_passes += 1
         return self.detector.detect(fs.images())
 
     def observe(self, rec) -> None:

@@ -81,6 +81,8 @@ class StatsMessage(_Msg):
     bpe_px: float | None
     views_missing: dict[str, int]            # per camera, frame sets it was missing from
     provider: str = ""
+    # detect passes since start: "full" (every view whole), "windows" (tracker-guided)
+    detector_passes: dict[str, int] = {}
     note: str = ""
 
 

@@ -84,7 +84,10 @@ class LoopStats:
         st = " ".join(f"{k}={v['median_ms']:.1f}/{v['p99_ms']:.1f}" for k, v in snap["stages"].items())
         bpe = "-" if snap["bpe_px"] is None else f"{snap['bpe_px']:.2f}px"
         miss = sum(snap["views_missing"].values())
-        return (f"{snap['fps']:5.1f} fps | in {snap['frames_in']} done {snap['frames_processed']} "
+        passes = snap.get("detector_passes") or {}
+        guided = (f" (full {passes.get('full', 0)} windows {passes['windows']})"
+                  if passes.get("windows") else "")
+        return (f"{snap['fps']:5.1f} fps | in {snap['frames_in']} done {snap['frames_processed']}{guided} "
                 f"dropped {snap['frames_dropped']} late {snap['deadline_misses']} L{snap['degrade_level']} | "
                 f"latency {snap['latency']['median_ms']:.1f}/{snap['latency']['p99_ms']:.1f} ms | "
                 f"ms med/p99 {st} | BPE {bpe} | missing views {miss}")

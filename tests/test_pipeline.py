@@ -84,3 +84,25 @@ def test_control_moves_a_viewpoint(cfg, clip):
     names = [vp.name for vp in p.novel.viewpoints]
     assert names == ["side", "top"]
     assert p.novel.viewpoints[0].eye == (100, -150, 90)
+
+
+def test_guided_model_run_reports_its_passes(cfg, clip):
+    from pathlib import Path
+
+    shipped = Path(__file__).resolve().parents[1] / "models" / "easyvis-pose.onnx"
+    if not shipped.is_file():
+        pytest.skip(f"no shipped model at {shipped}")
+    d = cfg.detector.model_copy(update={"type": "onnx", "model": str(shipped), "full_every": 3,
+                                        "window": [160, 224]})
+    p = Pipeline(cfg.model_copy(update={"detector": d}), clip=clip)
+    p.run(duration_s=3.0)
+    s = p.status()
+    passes = s.detector_passes
+    # every frame set taken was detected once; one or two may still be in render when it stops
+    assert s.frames_processed >= 5
+    assert 0 <= passes["full"] + passes["windows"] - s.frames_processed <= 2
+    assert passes["windows"] >= passes["full"] >= 1
+    from appliance.stats import LoopStats
+
+    assert f"(full {passes['full']} windows {passes['windows']})" in LoopStats(p.rig.names).line(s.model_dump())
+    assert p.errors == []
