@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import re
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -20,6 +19,7 @@ import cv2
 import numpy as np
 
 from .errors import CalibrationError, GeometryError
+from .tomlfile import read_toml
 
 
 @dataclass(frozen=True, eq=False)
@@ -232,13 +232,8 @@ def _toml_key(name: str) -> str:
 def load_rig(path: str | Path) -> Rig:
     """Read our rig TOML, anipose's calibration.toml or caliscope's config/camera_array.toml."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise CalibrationError(f"{path}: calibration file not found; run `appliance calibrate` "
-                               f"or point calibration.file at an existing rig TOML") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise CalibrationError(f"{path}: not valid TOML ({exc})") from None
+    data = read_toml(path, CalibrationError, "calibration file",
+                     "; run `appliance calibrate` or point calibration.file at an existing rig TOML")
     try:
         if "cameras" in data and "units" in data:
             return _from_ours(data)

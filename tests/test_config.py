@@ -70,3 +70,29 @@ def test_hardware_config_parses():
     assert cfg.source.type == "v4l2"
     assert [c.serial for c in cfg.source.v4l2.cameras] == [f"EV0-CAM{i}" for i in range(5)]
     assert cfg.detector.providers[-1] == "CPUExecutionProvider"
+
+
+def test_a_directory_or_unreadable_file_is_a_clear_error(tmp_path):
+    import os
+
+    with pytest.raises(ConfigError) as e:
+        load_config(tmp_path)
+    assert str(e.value) == f"{tmp_path}: is a directory, not a config file; name the .toml file in it"
+    p = tmp_path / "box.toml"
+    p.write_text("box = 'b'\n")
+    p.chmod(0)
+    try:
+        if os.access(p, os.R_OK):          # root reads anything: nothing to test
+            pytest.skip("running as root: every file is readable")
+        with pytest.raises(ConfigError, match=r"box.toml: cannot read the config file \(permission denied\)"):
+            load_config(p)
+    finally:
+        p.chmod(0o644)
+
+
+def test_cli_says_so_without_a_traceback(tmp_path, capsys):
+    from appliance.cli import main
+
+    assert main(["config", "check", str(tmp_path)]) != 0
+    err = capsys.readouterr().err
+    assert "is a directory, not a config file" in err and "Traceback" not in err

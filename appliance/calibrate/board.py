@@ -8,7 +8,6 @@ in the board frame, mm: x along the columns, y down the rows, z = 0 on the board
 from __future__ import annotations
 
 import struct
-import tomllib
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +18,7 @@ from pydantic import ValidationError
 
 from ..config.board import Board
 from ..errors import ConfigError
+from ..tomlfile import read_toml
 
 MM_PER_INCH = 25.4
 
@@ -26,13 +26,8 @@ MM_PER_INCH = 25.4
 def load_board(path: str | Path) -> Board:
     """A Board from our board TOML (a ``[board]`` table or top-level keys) or caliscope's charuco.toml."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: board file not found; write one (see "
-                          f"appliance/config/board.py) or use caliscope's charuco.toml") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    data = read_toml(path, ConfigError, "board file", "; write one (see appliance/config/board.py) or "
+                     "use caliscope's charuco.toml")
     table = data.get("board", data.get("charuco", data))
     if "aruco_scale" in table or "square_size_override_cm" in table:
         table = _from_caliscope(table, path)

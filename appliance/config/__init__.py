@@ -7,12 +7,12 @@ Relative paths in a config are relative to the config file's folder.
 """
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 from pydantic import ValidationError
 
 from ..errors import ConfigError
+from ..tomlfile import read_toml
 from .base import Strict
 from .cameras import Calibration, FakeSource, ReplaySource, Sim, Source, UsbArray, V4L2Camera, V4L2Source
 from .models import Detector, Pipeline, Reconstruct, Render, Viewpoint, Zenoh
@@ -48,12 +48,7 @@ def _fmt_loc(loc: tuple) -> str:
 
 def load_config(path: str | Path | None = None) -> ApplianceConfig:
     path = Path(path) if path else DEFAULT_CONFIG
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: config file not found (the default is {DEFAULT_CONFIG})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    data = read_toml(path, ConfigError, "config file", f" (the default is {DEFAULT_CONFIG})")
     return parse_config(data, path)
 
 
