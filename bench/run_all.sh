@@ -4,16 +4,20 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 A=.venv/bin/appliance
+DATA=${DATA:-runs/dataset-h2}      # the shipped model's dataset (make model)
 mkdir -p runs
 .venv/bin/python bench/render_cost.py | tee runs/bench-render.txt
 $A bench pipeline --duration 20 --out runs/bench-pipeline.json
 if [[ -x .venv-train/bin/appliance ]]; then
-  .venv-train/bin/appliance bench detector --data runs/dataset-head --out runs/bench-detector.json
+  .venv-train/bin/appliance bench detector --data $DATA --out runs/bench-detector.json
 else
-  $A bench detector --data runs/dataset-head --out runs/bench-detector.json
+  $A bench detector --data $DATA --out runs/bench-detector.json
 fi
-$A eval detector --data runs/dataset-head --out runs/eval-detector.json
+$A eval detector --data $DATA --limit 150 --out runs/eval-detector.json
+$A eval detector --data $DATA --limit 150 --no-refine --out runs/eval-detector-no-refine.json
 $A eval reconstruction --detector model --frames 30 --out runs/eval-reconstruction-model.json
+$A eval reconstruction --detector model --frames 30 --perturb-deg 0.2 --perturb-mm 0.3 \
+   --out runs/eval-reconstruction-model-perturbed.json
 $A eval reconstruction --detector oracle --noise-px 1.0 --frames 30 --perturb-deg 0.2 --perturb-mm 0.3 \
    --out runs/eval-reconstruction-oracle-perturbed.json
 if [[ "${1:-}" == "--soak" ]]; then
