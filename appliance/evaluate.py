@@ -217,6 +217,7 @@ def score(preds: Sequence[Objects], truths: Sequence[Objects], sigmas, nc: int, 
     out: dict = {"conf_threshold": conf_threshold, "max_dets": max_dets}
     for kind in ("box", "pose"):
         rows = {}
+        out[f"{kind}_best_f1"] = _best_f1([tally[kind, c] for c in range(nc)])
         for c in range(nc):
             tl = tally[kind, c]
             s = np.concatenate(tl.scores) if tl.scores else np.zeros(0)
@@ -238,6 +239,31 @@ def score(preds: Sequence[Objects], truths: Sequence[Objects], sigmas, nc: int, 
     out["p90_px"] = {k: (float(np.percentile(v, 90)) if v else float("nan")) for k, v in errors.items()}
     out["n_px"] = {k: len(v) for k, v in errors.items()}
     return out
+
+
+def _best_f1(tallies, grid=np.round(np.arange(0.05, 0.96, 0.01), 2)) -> dict:
+    """The one confidence threshold (of ``grid``) with the best class-mean F1 at IoU/OKS 0.5:
+    where Ultralytics' val reports its P and R, so the two are comparable."""
+    curves = []
+    for tl in tallies:
+        if tl.n_gt == 0 or not tl.scores:
+            continue
+        s = np.concatenate(tl.scores)
+        tp = np.concatenate(tl.tp, 1)[0]
+        live = ~np.concatenate(tl.ignore, 1)[0]
+        above = s[None, :] > grid[:, None]                    # (T, N)
+        ndet = (above & live).sum(1)
+        ntp = (above & live & tp).sum(1)
+        p = np.where(ndet > 0, ntp / np.maximum(ndet, 1), 1.0)
+        r = ntp / tl.n_gt
+        curves.append((p, r))
+    if not curves:
+        return {"conf": None, "precision": float("nan"), "recall": float("nan"), "f1": float("nan")}
+    p = np.mean([c[0] for c in curves], 0)
+    r = np.mean([c[1] for c in curves], 0)
+    f1 = 2 * p * r / np.maximum(p + r, 1e-9)
+    i = int(np.argmax(f1))
+    return {"conf": float(grid[i]), "precision": float(p[i]), "recall": float(r[i]), "f1": float(f1[i])}
 
 
 def _pixel_errors(pk: np.ndarray, gk: np.ndarray, c: int, errors: dict) -> None:
@@ -319,6 +345,12 @@ def table(result: dict, names: dict[int, str] | None = None) -> str:
                          + f" | {px}")
     lines.append(f"P and R at confidence > {result.get('conf_threshold', '?')} and IoU/OKS 0.5; "
                  f"OKS k = {result['sigmas']}; jaw/wrist: median error of matched graspers, px")
+    for var, r in result["variants"].items():
+        if "box_best_f1" in r:
+            b, p = r["box_best_f1"], r["pose_best_f1"]
+            lines.append(f"{var} at the best-F1 confidence (as Ultralytics' val reports P, R): box P {b['precision']:.3f} "
+                         f"R {b['recall']:.3f} (conf {b['conf']}), pose P {p['precision']:.3f} "
+                         f"R {p['recall']:.3f} (conf {p['conf']})")
     return "\n".join(lines)
 
 

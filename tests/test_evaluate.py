@@ -105,6 +105,10 @@ def test_score_threshold_jaw_order_and_pixel_errors():
     assert r["box"]["per_class"][1]["map50"] == pytest.approx(1.0)               # but it ranks first for AP
     s = score([pred], [gt], K, 2, conf_threshold=0.35, symmetric_jaws=False)
     assert s["pose"]["per_class"][0]["map50"] < r["pose"]["per_class"][0]["map50"]
+    # best F1 over one shared threshold: above 0.2 and at most 0.29 keeps the bean at 0.3 and
+    # drops the false grasper at 0.2: P = R = 1 for both classes; the first such is 0.2 (> 0.2)
+    b = r["box_best_f1"]
+    assert (b["conf"], b["precision"], b["recall"], b["f1"]) == (0.2, 1.0, 1.0, 1.0)
 
 
 def test_read_labels(tmp_path):
