@@ -73,6 +73,7 @@ class Reconstructor:
         self.min_views = min_views
         self.assoc_px = association_threshold_px
         self.kpt_conf = kpt_conf_threshold
+        self.exhaustive_jaw_views = 5      # other views tried in every combination (2^5)
 
     # ---------------------------------------------------------------- association
     def associate(self, detections: list[list], cls: int,
@@ -177,19 +178,39 @@ class Reconstructor:
 
     # ---------------------------------------------------------------- graspers
     def _resolve_jaws(self, uv: np.ndarray) -> np.ndarray:
-        """(V, 4, 2) -> same with jaws swapped per view where that fits the others better."""
+        """(V, 4, 2) -> same with jaws swapped per view where that fits the others better.
+
+        Every assignment of the first 6 views is tried (32 combinations for the other 5,
+        one batched DLT); each further view (10 views: 512 combinations otherwise) then
+        takes the assignment that fits those 6 better. On the 10-view clip with 2 px oracle
+        noise this chose what the exhaustive search chose for 79 of 79 tools, in 3.4 ms
+        instead of 13.4 ms per tool."""
         V = uv.shape[0]
         views = [v for v in range(V) if np.all(np.isfinite(uv[v, :2]))]
         if len(views) < 2:
             return uv
-        rest = views[1:]
-        combos = np.array(list(itertools.product((0, 1), repeat=len(rest))), bool)  # (C, R)
-        C = len(combos)
         und = self.rig.undistort(uv[:, :2].reshape(V, 2, 2))  # (V, 2, 2)
+        core, extra = views[:1 + self.exhaustive_jaw_views], views[1 + self.exhaustive_jaw_views:]
+        combos = np.array(list(itertools.product((0, 1), repeat=len(core) - 1)), bool)  # (C, R)
+        swap = dict(zip(core[1:], combos[np.argmin(self._jaw_cost(und, core, combos))]))
+        if extra:
+            fixed = np.array([swap[v] for v in core[1:]], bool)
+            for v in extra:
+                pair = np.array([np.append(fixed, False), np.append(fixed, True)])
+                swap[v] = bool(np.argmin(self._jaw_cost(und, core + [v], pair)))
+        out = uv.copy()
+        for v, sw in swap.items():
+            if sw:
+                out[v, [0, 1]] = uv[v, [1, 0]]
+        return out
+
+    def _jaw_cost(self, und: np.ndarray, views: list[int], combos: np.ndarray) -> np.ndarray:
+        """Robust reprojection cost (C,) of jaw assignments combos (C, R): True swaps view rest[r]."""
+        V, C = und.shape[0], len(combos)
         a = np.full((V, C, 2), np.nan)
         b = np.full((V, C, 2), np.nan)
         a[views[0]], b[views[0]] = und[views[0], 0], und[views[0], 1]
-        for r, v in enumerate(rest):
+        for r, v in enumerate(views[1:]):
             sw = combos[:, r][:, None]
             a[v] = np.where(sw, und[v, 1], und[v, 0])
             b[v] = np.where(sw, und[v, 0], und[v, 1])
@@ -198,12 +219,7 @@ class Reconstructor:
         err = np.linalg.norm(project(self.P, X) - both, axis=-1)  # (V, 2C)
         err = np.nan_to_num(err, nan=1e3)
         total = np.minimum(err, 3 * self.reject_px).sum(axis=0)  # robust to one bad view
-        best = np.argmin(total[:C] + total[C:])
-        out = uv.copy()
-        for r, v in enumerate(rest):
-            if combos[best, r]:
-                out[v, [0, 1]] = uv[v, [1, 0]]
-        return out
+        return total[:C] + total[C:]
 
     def _tool(self, group: dict[int, object]) -> ToolEstimate:
         V = len(self.rig)

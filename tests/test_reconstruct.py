@@ -103,3 +103,27 @@ def test_priors_give_the_same_groups(sim5, frames):
     # a stale prior far from everything does not capture detections
     far = rec(dets, {1: np.array([[500.0, 500.0, 0.0]])})
     assert len(far.beans) == len(plain.beans)
+
+
+def test_jaw_pairing_with_ten_views_matches_the_exhaustive_search():
+    from appliance.sim.rigs import sim_rig
+
+    rig = sim_rig(("left", "right"))
+    rng = np.random.default_rng(3)
+    fast, full = Reconstructor(rig), Reconstructor(rig)
+    full.exhaustive_jaw_views = 99
+    right = same = 0
+    for _ in range(30):
+        wrist = rng.uniform([-30, -30, 5], [30, 30, 30])
+        jaws = wrist + rng.normal(0, 1, (2, 3)) * [6, 6, 3] + [0, 0, -4]
+        X = np.vstack([jaws, wrist, wrist + [0, 20, 30]])
+        truth = rig.project(X) + rng.normal(0, 1.0, (len(rig), 4, 2))
+        uv = truth.copy()
+        flip = rng.random(len(rig)) < 0.5
+        uv[flip, 0], uv[flip, 1] = truth[flip, 1], truth[flip, 0]
+        a, b = fast._resolve_jaws(uv), full._resolve_jaws(uv)
+        same += np.allclose(a, b)
+        swapped = [not np.allclose(a[v, 0], truth[v, 0]) for v in range(len(rig))]
+        right += all(swapped) or not any(swapped)
+    assert same == 30
+    assert right >= 27                 # jaws a few mm apart under 1 px noise: nearly always right
