@@ -307,7 +307,8 @@ class Detector:
         """From an ``appliance.config.Detector`` section; ``resolve`` maps the model path (cfg.resolve)."""
         return cls(resolve(cfg.model), providers=list(cfg.providers), conf_threshold=cfg.conf_threshold,
                    iou_threshold=cfg.iou_threshold, threads=cfg.threads, refine=cfg.refine,
-                   window_hw=tuple(cfg.window) if cfg.window else None, **kwargs)
+                   window_hw=tuple(cfg.window) if cfg.window else None,
+                   **({"input_hw": tuple(cfg.input)} if cfg.input else {}), **kwargs)
 
     def __repr__(self) -> str:
         return (f"Detector({self.path.name}, {self.provider}, input {self.input_hw[0]}x{self.input_hw[1]}, "

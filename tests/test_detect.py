@@ -440,3 +440,15 @@ def test_bench_detector_times_every_mode(fixed):
     assert r["guided_mean_ms"] == pytest.approx((r["ours_refine"]["median_ms"] + 3 * r["windows"]["median_ms"]) / 4)
     text = report(r)
     assert "128x160 native-resolution windows" in text and "every 4 frame sets" in text
+
+
+def test_from_config_sizes(fixed, tmp_path):
+    from appliance.config import Detector as DetectorConfig
+    from appliance.config import parse_config
+    from appliance.errors import ConfigError
+
+    cfg = DetectorConfig(model="fixed.onnx", input=[192, 256], window=[160, 224], refine=True)
+    det = Detector.from_config(cfg, lambda p: fixed.parent / p)
+    assert det.input_hw == (192, 256) and det.window_hw == (160, 224) and det.refine
+    with pytest.raises(ConfigError, match=r"detector.window: .*multiples of 32"):
+        parse_config({"detector": {"window": [150, 224]}})

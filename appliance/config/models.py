@@ -19,6 +19,9 @@ class Detector(Strict):
     threads: int = Field(2, ge=1, le=64)
     # second pass on a native-resolution window around each grasper (detect.py)
     refine: bool = True
+    # network input [H, W] of the full pass (multiples of 32; empty: the frame letterboxed into
+    # the model's export size, 256x320 for 640x480). Smaller is faster and loses small objects.
+    input: list[int] = []
     # native-resolution window [H, W] of the refine pass and of tracking (multiples of 32; empty:
     # the network input, 256x320, the size of the training crops)
     window: list[int] = []
@@ -31,7 +34,7 @@ class Detector(Strict):
     oks_sigmas: dict[str, list[float]] = {"grasper": [0.025, 0.025, 0.025, 0.05],
                                           "bean": [0.1, 0.1, 0.1, 0.1]}
 
-    @field_validator("window")
+    @field_validator("window", "input")
     @classmethod
     def _window_hw(cls, v: list[int]) -> list[int]:
         if v and (len(v) != 2 or any(x < 32 or x % 32 for x in v)):
