@@ -29,8 +29,10 @@ clean:
 	rm -rf .venv .venv-train .pytest_cache
 
 # The shipped model, reproducibly (about 4.5 h on this 2-core machine; see models/README.md).
-# Stages 1-2 trained on whole-tool boxes; stages 3-4 on head boxes plus native-resolution
-# windows around the heads (what the refine pass and the guided windows see).
+# Stages 1-2 trained on whole-tool boxes; stages 3-5 on head boxes plus native-resolution
+# windows around the heads (what the refine pass and the guided windows see); stage 5 with
+# jaw A the tip left of the shaft axis (synth, relabel and crops now write that order, so on
+# a fresh run order-jaws finds nothing to do; the shipped model's stages 1-4 saw unordered jaws).
 model: train-env
 	.venv-train/bin/appliance dataset synth --out runs/dataset --images 3000 --seed 0
 	.venv-train/bin/appliance train --data runs/dataset --run runs/train-t --hours 1.5 --scale t
@@ -41,5 +43,8 @@ model: train-env
 	.venv-train/bin/appliance train --data runs/dataset-h2 --run runs/train-m5 --epochs 2 --hours 0 \
 	    --init runs/train-head/train/weights/best.pt --lr0 0.005
 	.venv-train/bin/appliance dataset crops --data runs/dataset-h2 --images 1500 --seed 7
-	.venv-train/bin/appliance train --data runs/dataset-h2 --run runs/train-m6 --hours 1.65 \
-	    --init runs/train-m5/train/weights/last.pt --lr0 0.004 --export models/easyvis-pose.onnx
+	.venv-train/bin/appliance train --data runs/dataset-h2 --run runs/train-m6 --epochs 2 --hours 0 \
+	    --init runs/train-m5/train/weights/last.pt --lr0 0.004
+	.venv-train/bin/appliance dataset order-jaws --data runs/dataset-h2
+	.venv-train/bin/appliance train --data runs/dataset-h2 --run runs/train-m7 --hours 1.25 \
+	    --init runs/train-m6/train/weights/last.pt --lr0 0.004 --export models/easyvis-pose.onnx

@@ -75,6 +75,13 @@ def cmd_dataset_crops(args) -> int:
     return 0
 
 
+def cmd_dataset_order_jaws(args) -> int:
+    from .dataset import order_labels
+
+    print(f"ordered the jaws in {args.data}: {order_labels(Path(args.data))}")
+    return 0
+
+
 def cmd_train(args) -> int:
     import importlib.util
 
@@ -145,6 +152,9 @@ def build_parser() -> argparse.ArgumentParser:
     dc.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="window size (default 320 256)")
     dc.add_argument("--seed", type=int, default=0)
     dc.set_defaults(func=cmd_dataset_crops)
+    do = dsub.add_parser("order-jaws", help="label jaw A as the tip left of the shaft axis (datasets made before)")
+    do.add_argument("--data", required=True)
+    do.set_defaults(func=cmd_dataset_order_jaws)
 
     t = add("train", cmd_train, "train the pose model (needs the [train] extra) and export ONNX")
     t.add_argument("--data", default="runs/dataset")

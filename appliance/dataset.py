@@ -5,6 +5,11 @@ wrist, shaft point; ``flip_idx`` swaps the jaws. Beans carry their centre in all
 four keypoint slots, so the model learns a precise bean centre (a box centre is
 not one) and every class has the same keypoint layout.
 Visibility: 2 visible, 1 in the image but occluded, 0 outside the image (x=y=0).
+The two jaw tips look alike, so which one is "A" must be decidable from the image
+or a model learns their average (measured: both predicted on one spot between
+them): in every label jaw A is the tip on the left of the shaft axis as the image
+shows it (wrist minus shaft point; cross product > 0 in image coordinates), jaw B
+the other. A horizontal flip swaps the sides, which ``flip_idx`` does too.
 A bean's box is the tight box of its visible pixels (its mask). A grasper's box
 covers its functional head, as under a laparoscope: the in-image keypoints
 (jaws, wrist, shaft point) with a margin, cut to the tool's pixels. A box over
@@ -63,6 +68,7 @@ def instances(fs: SimFrameSet, v: int) -> list[Instance]:
         vis = truth.visibility[v, t]
         kp[:, :2] = np.where(vis[:, None] > 0, truth.keypoints_2d[v, t], 0.0)
         kp[:, 2] = vis
+        kp = order_jaws(kp)
         box = head_box(view.tool_mask(t), kp)
         if box is None:
             continue
@@ -75,6 +81,46 @@ def instances(fs: SimFrameSet, v: int) -> list[Instance]:
         c = truth.beans_2d[v, b] if vis > 0 else np.zeros(2)
         out.append(Instance(1, box, np.tile([c[0], c[1], vis], (4, 1))))
     return out
+
+
+def order_jaws(kp: np.ndarray) -> np.ndarray:
+    """Keypoints (4, 3) x y v of a grasper with jaw A the tip left of the image's shaft axis.
+
+    The axis runs from the shaft point to the wrist, or from the wrist to the jaws'
+    midpoint when the shaft point is not in the image. Unchanged when a jaw or the
+    axis is unknown."""
+    kp = np.array(kp, float)
+    if not (kp[:3, 2] > 0).all():
+        return kp
+    wrist = kp[2, :2]
+    axis = wrist - kp[3, :2] if kp[3, 2] > 0 else (kp[0, :2] + kp[1, :2]) / 2 - wrist
+    if np.hypot(*axis) < 1e-6:
+        return kp
+    side = [axis[0] * (j[1] - wrist[1]) - axis[1] * (j[0] - wrist[0]) for j in kp[:2, :2]]
+    if side[0] < side[1]:
+        kp[[0, 1]] = kp[[1, 0]]
+    return kp
+
+
+def order_labels(data: Path) -> dict:
+    """Rewrite every grasper label under ``data/labels`` with its jaws ordered (order_jaws)."""
+    counts = {"files": 0, "swapped": 0}
+    for lab in sorted(Path(data).glob("labels/*/*.txt")):
+        lines, changed = [], False
+        for line in lab.read_text().splitlines():
+            vals = np.array(line.split(), float)
+            if int(vals[0]) == 0 and vals.size == 17:
+                kp = vals[5:].reshape(4, 3)
+                new = order_jaws(kp)
+                if not np.array_equal(new, kp):
+                    counts["swapped"] += 1
+                    changed = True
+                    line = " ".join([line.split()[0]] + line.split()[1:5] + [f"{x:.6f}" for x in new.ravel()])
+            lines.append(line)
+        if changed:
+            lab.write_text("\n".join(lines) + "\n")
+        counts["files"] += 1
+    return counts
 
 
 def head_box(mask: np.ndarray, kp: np.ndarray, min_px: int = MIN_TOOL_PX):
@@ -134,7 +180,7 @@ def relabel(src: Path, dst: Path) -> dict:
                 if box is None:
                     counts["dropped"] += 1
                     continue
-                lines += label_lines([Instance(0, box, kp)], w, h)
+                lines += label_lines([Instance(0, box, order_jaws(kp))], w, h)
                 counts["grasper"] += 1
             (dst / "labels" / split / lab.name).write_text("\n".join(lines) + ("\n" if lines else ""))
     text = (src / "data.yaml").read_text().replace(str(src.resolve()), str(dst.resolve()))
@@ -316,7 +362,7 @@ def crop_instances(insts: list[Instance], x0: int, y0: int, w: int, h: int,
         kp[out_of] = 0.0
         if inst.cls == 0 and not (kp[:3, 2] > 0).any():
             continue
-        out.append(Instance(inst.cls, c, kp))
+        out.append(Instance(inst.cls, c, order_jaws(kp) if inst.cls == 0 else kp))
     return out
 
 

@@ -135,3 +135,38 @@ def test_head_crops_are_native_pixels_of_the_frame(ds, tmp_path):
     head_crops(data, size=(320, 256), seed=1)
     assert len(list((data / "labels" / "train").glob("crop*.txt"))) == len(crops)
     assert all(not p.name.startswith("crop_crop_") for p in (data / "labels" / "train").glob("*"))
+
+
+def test_jaw_a_is_left_of_the_shaft_axis():
+    from appliance.dataset import order_jaws
+
+    # shaft from the upper right down to the wrist at (100, 100)
+    kp = np.array([[90, 120, 2], [80, 95, 2], [100, 100, 2], [150, 50, 2]], float)
+    for given in (kp, kp[[1, 0, 2, 3]]):
+        np.testing.assert_array_equal(order_jaws(given)[:2], [[80, 95, 2], [90, 120, 2]])
+    # mirrored (x -> 640 - x): the sides swap, as flip_idx swaps the slots
+    m = kp.copy()
+    m[:, 0] = 640 - m[:, 0]
+    np.testing.assert_array_equal(order_jaws(m)[:2], [[550, 120, 2], [560, 95, 2]])
+    # no shaft point in the image: the axis is wrist -> jaw midpoint, same answer
+    k = kp.copy()
+    k[3] = 0
+    np.testing.assert_array_equal(order_jaws(k)[:2], [[80, 95, 2], [90, 120, 2]])
+    # a jaw outside the image: nothing to order
+    k = kp.copy()
+    k[0] = 0
+    np.testing.assert_array_equal(order_jaws(k), k)
+
+
+def test_synth_labels_have_ordered_jaws(ds):
+    from appliance.dataset import order_jaws, order_labels
+
+    out, _ = ds
+    n = 0
+    for lab in (out / "labels" / "train").glob("*.txt"):
+        for inst in _read_labels(lab, 640, 480):
+            if inst.cls == 0:
+                np.testing.assert_allclose(order_jaws(inst.keypoints), inst.keypoints, atol=1e-3)
+                n += 1
+    assert n >= 3
+    assert order_labels(out)["swapped"] == 0      # already ordered: nothing to rewrite
