@@ -1,0 +1,106 @@
+"""Detector modes on the fake array's clip: 3D accuracy against the simulator's truth and
+the detect stage's time, side by side in one run.
+
+    .venv/bin/python bench/detect_modes.py [--model models/easyvis-pose.onnx] [--frames 90]
+
+Modes: full passes (with and without the refine pass, two window sizes), tracker-
+guided (a full pass every N frame sets, windows between; appliance/guided.py) and a
+smaller full-pass input. Per mode: full and window passes run, tracked tools per
+frame set (the clip has one), median 3D error of the jaw tips and wrist (mm) and of
+the shaft direction (degrees), detect time median and p90 (ms). 5 views, 640x480.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from appliance.config import load_config  # noqa: E402
+from appliance.detect import Detector  # noqa: E402
+from appliance.guided import GuidedStage  # noqa: E402
+from appliance.reconstruct import Reconstructor  # noqa: E402
+from appliance.runtime import ModelStage, build_rig, render_clip  # noqa: E402
+from appliance.track import Tracker  # noqa: E402
+
+# (name, full_every, window, refine, input)
+MODES = [
+    ("full", 1, None, False, None),
+    ("full+refine 256x320", 1, None, True, None),
+    ("full+refine 160x224", 1, (160, 224), True, None),
+    ("guided 4, 160x224", 4, (160, 224), True, None),
+    ("guided 4, 160x224, no refine", 4, (160, 224), False, None),
+    ("guided 4, 192x256", 4, (192, 256), True, None),
+    ("guided 6, 160x224", 6, (160, 224), True, None),
+    ("guided 4, 160x224, input 192x256", 4, (160, 224), True, (192, 256)),
+]
+
+
+def _errors(tool, truth) -> tuple[float, float, float]:
+    g = truth[np.argmin([np.nanmean(np.linalg.norm(t - tool.keypoints_mm, axis=1)) for t in truth])]
+    k = tool.keypoints_mm
+    jaw = min(np.linalg.norm(k[0] - g[0]) + np.linalg.norm(k[1] - g[1]),
+              np.linalg.norm(k[0] - g[1]) + np.linalg.norm(k[1] - g[0])) / 2
+    axis = (g[2] - g[3]) / np.linalg.norm(g[2] - g[3])
+    shaft = np.degrees(np.arccos(np.clip(abs(tool.shaft_dir @ axis), -1, 1)))
+    return jaw, np.linalg.norm(k[2] - g[2]), shaft
+
+
+def run(model: Path, frames: int) -> list[dict]:
+    cfg = load_config(None)
+    clip = render_clip(cfg)
+    rig = build_rig(cfg)
+    images = [[cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in s] for s in clip.jpegs]
+    frames = min(frames, len(images))
+    out = []
+    for name, every, window, refine, inp in MODES:
+        det = Detector(model, window_hw=window, refine=refine, **({"input_hw": inp} if inp else {}))
+        stage = GuidedStage(det, rig, every) if every > 1 else ModelStage(det)
+        rec, tracker = Reconstructor(rig), Tracker()
+        err, ms, tools = {"jaw_mm": [], "wrist_mm": [], "shaft_deg": []}, [], []
+        for i in range(frames):
+            fs = SimpleNamespace(images=lambda i=i: images[i])
+            t0 = time.perf_counter()
+            dets = stage.detect_frameset(fs)
+            ms.append((time.perf_counter() - t0) * 1e3)
+            r = tracker.update(rec(dets, tracker.priors()), i / clip.fps)
+            stage.observe(r)
+            tools.append(len(r.tools))
+            for t in r.tools:
+                for key, e in zip(err, _errors(t, clip.truths[i].keypoints_3d)):
+                    err[key].append(e)
+        row = {"mode": name, "full_passes": getattr(stage, "full_passes", frames),
+               "window_passes": getattr(stage, "window_passes", 0), "tools_per_frame": float(np.mean(tools)),
+               **{k: float(np.nanmedian(v)) if v else None for k, v in err.items()},
+               "detect_median_ms": float(np.median(ms)), "detect_p90_ms": float(np.percentile(ms, 90)),
+               "detect_mean_ms": float(np.mean(ms))}
+        print(f"{name:<34} full {row['full_passes']:3d} win {row['window_passes']:3d} tools {row['tools_per_frame']:.2f}"
+              f" | jaw {row['jaw_mm']:.2f} wrist {row['wrist_mm']:.2f} mm shaft {row['shaft_deg']:.2f} deg"
+              f" | detect {row['detect_median_ms']:.1f} / {row['detect_p90_ms']:.1f} ms (mean {row['detect_mean_ms']:.1f})",
+              flush=True)
+        out.append(row)
+    return out
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", default=str(REPO / "models" / "easyvis-pose.onnx"))
+    p.add_argument("--frames", type=int, default=90)
+    p.add_argument("--out", default="")
+    a = p.parse_args()
+    rows = run(Path(a.model), a.frames)
+    if a.out:
+        Path(a.out).write_text(json.dumps(rows, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
