@@ -59,7 +59,8 @@ def _stock(model: Path, ims, input_hw, conf: float, iou: float):
 
 def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int = 2, warmup: int = 10,
           conf: float = 0.35, iou: float = 0.6, stock: bool = True, ablation: bool = False,
-          block: int = 30, window_hw: tuple[int, int] | None = None, full_every: int = 1) -> dict:
+          block: int = 30, window_hw: tuple[int, int] | None = None, full_every: int = 1,
+          refine: bool = False) -> dict:
     """Median and p99 per frame set for ours (with a stage breakdown) and, if available, the stock predictor.
 
     Also ours with the refine pass, and the window pass of tracker-guided detection
@@ -143,9 +144,11 @@ def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int
         result[name] = _stats(ms, cpu[name])
     result["ours_stages_median_ms"] = {k: float(np.median(v)) for k, v in stages.items()}
     result["detections_per_set"] = sum(len(v) for v in det.detect(ims))
-    # tracker-guided: one full pass (with refine) every full_every frame sets, windows between
+    # tracker-guided: one full pass (with refine if configured) every full_every frame sets,
+    # windows between
     n = max(1, full_every)
-    result["guided_mean_ms"] = (result["ours_refine"]["median_ms"]
+    result["guided_refine"] = refine
+    result["guided_mean_ms"] = (result["ours_refine" if refine else "ours"]["median_ms"]
                                 + (n - 1) * result["windows"]["median_ms"]) / n
     if "stock" in times:
         result["speedup_median"] = result["stock"]["median_ms"] / result["ours"]["median_ms"]
@@ -170,7 +173,8 @@ def report(r: dict) -> str:
                  f"decode {s['decode']:.1f} ms")
     w = r["window"]
     lines.append(f"refine and windows: {w[0]}x{w[1]} native-resolution windows, one per view; guided "
-                 f"(a full pass with refine every {r['full_every']} frame sets, windows between): "
+                 f"(a full pass{' with refine' if r.get('guided_refine') else ''} every {r['full_every']} "
+                 f"frame sets, windows between): "
                  f"{r['guided_mean_ms']:.1f} ms per frame set on average")
     if "speedup_median" in r:
         lines.append(f"ours is {r['speedup_median']:.2f}x faster than the stock predictor (median); "
@@ -186,7 +190,7 @@ def cmd_bench_detector(args) -> int:
     r = bench(model, Path(args.data), sets=args.sets, views=args.views, threads=args.threads or cfg.detector.threads,
               conf=cfg.detector.conf_threshold, iou=cfg.detector.iou_threshold, stock=not args.no_stock,
               ablation=args.ablation, window_hw=tuple(cfg.detector.window) or None,
-              full_every=cfg.detector.full_every)
+              full_every=cfg.detector.full_every, refine=cfg.detector.refine)
     print(report(r))
     if args.out:
         Path(args.out).write_text(json.dumps(r, indent=1) + "\n")

@@ -433,13 +433,14 @@ def test_real_model_bad_frames_never_raise(real):
 def test_bench_detector_times_every_mode(fixed):
     from appliance.bench_detect import bench, report
 
-    r = bench(fixed, _dataset(), sets=4, warmup=1, stock=False, block=2, window_hw=(128, 160), full_every=4)
+    r = bench(fixed, _dataset(), sets=4, warmup=1, stock=False, block=2, window_hw=(128, 160), full_every=4,
+              refine=True)
     for name in ("ours", "ours_refine", "windows"):
         assert r[name]["n"] == 4 and r[name]["median_ms"] > 0
     assert r["window"] == [128, 160]
     assert r["guided_mean_ms"] == pytest.approx((r["ours_refine"]["median_ms"] + 3 * r["windows"]["median_ms"]) / 4)
     text = report(r)
-    assert "128x160 native-resolution windows" in text and "every 4 frame sets" in text
+    assert "128x160 native-resolution windows" in text and "with refine every 4 frame sets" in text
 
 
 def test_from_config_sizes(fixed, tmp_path):
