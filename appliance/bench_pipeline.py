@@ -1,6 +1,7 @@
 """`appliance bench pipeline`: stage timings of the whole loop, shaped like the paper's
 timing figure, for 5 and 10 views with one 640x480 novel view rendered and
-published to a real Zenoh subscriber on loopback. The fake arrays replay
+published to a real Zenoh subscriber on loopback (a display in its own process, so
+the resident size measured is the daemon's alone). The fake arrays replay
 pre-rendered clips, so the simulator is not counted. Also the daemon's resident
 memory, sampled once a second (``--duration 600`` for the 10-minute soak).
 """
@@ -8,8 +9,8 @@ from __future__ import annotations
 
 import json
 import socket
-import threading
-import time
+import subprocess
+import sys
 from pathlib import Path
 
 from .config import REPO, load_config
@@ -29,9 +30,28 @@ def rss_mb() -> float:
     return float("nan")
 
 
-def bench_one(config: Path, duration_s: float, detector: str, fps: float | None) -> dict:
-    import zenoh
+# The display process: subscribe, count views and poses until stdin says stop, print the counts.
+DISPLAY = """
+import json, sys, threading, zenoh
+zc = zenoh.Config()
+zc.insert_json5("mode", '"client"')
+zc.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+zc.insert_json5("scouting/multicast/enabled", "false")
+zc.insert_json5("scouting/gossip/enabled", "false")
+s = zenoh.open(zc)
+got, lock = {"views": 0, "poses": 0}, threading.Lock()
+def on(sample):
+    with lock:
+        got["views" if "/view/" in str(sample.key_expr) else "poses"] += 1
+sub = s.declare_subscriber(sys.argv[2], on)
+sys.stdin.readline()
+sub.undeclare()
+s.close()
+print(json.dumps(got), flush=True)
+"""
 
+
+def bench_one(config: Path, duration_s: float, detector: str, fps: float | None) -> dict:
     from .pipeline import Pipeline
     from .publish import Publisher
     from .runtime import render_clip
@@ -49,27 +69,23 @@ def bench_one(config: Path, duration_s: float, detector: str, fps: float | None)
     pipe = Pipeline(cfg, clip=clip)
     pub = Publisher(cfg.zenoh, cfg.box, status=pipe.status, on_control=pipe.on_control)
     pipe.publisher = pub
-    # a display on the other end of loopback, as an operating-room monitor would be
-    zc = zenoh.Config()
-    zc.insert_json5("mode", '"client"')
-    zc.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    zc.insert_json5("scouting/multicast/enabled", "false")
-    zc.insert_json5("scouting/gossip/enabled", "false")
-    display = zenoh.open(zc)
-    got = {"views": 0, "poses": 0}
-    lock = threading.Lock()
-
-    def on_sample(sample):
-        with lock:
-            got["views" if "/view/" in str(sample.key_expr) else "poses"] += 1
-
-    sub = display.declare_subscriber(f"{cfg.zenoh.prefix}/{cfg.box}/**", on_sample)
+    # a display on the other end of loopback, as an operating-room monitor would be: its own
+    # process, so that the resident size measured here is the daemon's alone
+    display = subprocess.Popen([sys.executable, "-c", DISPLAY, f"tcp/127.0.0.1:{port}",
+                                f"{cfg.zenoh.prefix}/{cfg.box}/**"],
+                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     rss = []
-    pipe.run(duration_s, on_second=lambda s: rss.append(rss_mb()))
-    snap = pipe.status().model_dump()
-    sub.undeclare()
-    display.close()
-    pub.close()
+    try:
+        pipe.run(duration_s, on_second=lambda s: rss.append(rss_mb()))
+        snap = pipe.status().model_dump()
+    finally:
+        try:
+            out, _ = display.communicate("stop\n", timeout=10)
+            got = json.loads(out.strip().splitlines()[-1])
+        except (subprocess.TimeoutExpired, ValueError, IndexError):
+            display.kill()
+            got = {"views": 0, "poses": 0}
+        pub.close()
     half = len(rss) // 2
     return {"config": str(config), "views": len(pipe.rig), "detector": getattr(pipe.detector, "provider", detector),
             "source_fps": cfg.source.fake.fps, "duration_s": duration_s, "fps": snap["frames_processed"] / duration_s,
