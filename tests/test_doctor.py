@@ -305,3 +305,15 @@ def test_a_port_held_by_another_program_fails(tmp_path):
     assert "Address already in use" in checks["zenoh"].detail
     assert checks["zenoh"].fix.startswith("stop the program that listens there")
     assert checks["zenoh.displays"].status == SKIP
+
+
+def test_shipped_model_on_the_exact_rig_is_not_called_a_drifted_rig(tmp_path, capsys):
+    # The model's grasper keypoints are several px off; its bean centres about one: the rig is
+    # judged by the beans, so the exact simulated rig passes.
+    shipped = Path(__file__).resolve().parents[1] / "models" / "easyvis-pose.onnx"
+    if not shipped.is_file():
+        pytest.skip(f"no shipped model at {shipped}")
+    _, checks = run_json(write_config(tmp_path, detector=f'type = "onnx"\nmodel = "{shipped}"'), capsys)
+    bpe = checks["calibration.bpe"]
+    assert bpe["status"] == "pass", bpe["detail"]
+    assert bpe["data"]["probe"] == "bean centres" and bpe["data"]["bpe_px"] < 3.0

@@ -7,6 +7,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import numpy as np
+
 from ..config import ApplianceConfig
 from .checks import BPE_FAIL_PX, BPE_WARN_PX, FAIL, PASS, SKIP, WARN, Capture, Check
 
@@ -77,6 +79,9 @@ def _age(cfg: ApplianceConfig, path: Path | None) -> Check:
     return Check("calibration.age", PASS, f"{days:.0f} days old (limit {limit:g})", data=data)
 
 
+MIN_BEAN_OBSERVATIONS = 10     # bean views in the sampled frame sets, to judge the rig by beans
+
+
 def _bpe(cfg: ApplianceConfig, rig, stage, note: str, cap: Capture | None) -> Check:
     """The reprojection error of the current detections: a moved camera shows up here.
 
@@ -84,6 +89,10 @@ def _bpe(cfg: ApplianceConfig, rig, stage, note: str, cap: Capture | None) -> Ch
     gate): the pipeline's robust triangulation drops a view that disagrees by
     more than reject_threshold_px, which hides a drifted rig behind a low BPE
     and objects split in two. The pipeline's own figure is in the detail.
+
+    The beans' centres are the probe when there are enough of them: a model finds
+    them to about a pixel, while its grasper keypoints are several pixels off, which
+    would read as a drifted rig on a perfect one. Without beans every point counts.
     """
     from ..reconstruct import Reconstructor
 
@@ -99,13 +108,16 @@ def _bpe(cfg: ApplianceConfig, rig, stage, note: str, cap: Capture | None) -> Ch
                            kpt_conf_threshold=cfg.detector.kpt_conf_threshold)
     live = Reconstructor(rig, r.reject_threshold_px, r.min_views, r.association_threshold_px,
                          cfg.detector.kpt_conf_threshold)
-    total = n = live_total = live_n = detections = 0
+    total = n = live_total = live_n = detections = bean_total = bean_n = 0
     for fs in cap.samples:
         dets = stage.detect_frameset(fs)
         detections += sum(len(d or []) for d in dets)
         a, b = strict(dets), live(dets)
         if a.bpe_count:
             total, n = total + a.bpe_px * a.bpe_count, n + a.bpe_count
+        for bean in a.beans:
+            if np.isfinite(bean.bpe_px):
+                bean_total, bean_n = bean_total + bean.bpe_px * bean.used.sum(), bean_n + int(bean.used.sum())
         if b.bpe_count:
             live_total, live_n = live_total + b.bpe_px * b.bpe_count, live_n + b.bpe_count
     by = f" ({note})" if note else ""
@@ -113,11 +125,14 @@ def _bpe(cfg: ApplianceConfig, rig, stage, note: str, cap: Capture | None) -> Ch
         return Check("calibration.bpe", WARN, f"nothing reconstructed in {len(cap.samples)} frame sets "
                      f"({detections} detections){by}",
                      "put a grasper or beans where two cameras see them and run again")
+    probe = "all points"
+    if bean_n >= MIN_BEAN_OBSERVATIONS:
+        total, n, probe = bean_total, bean_n, "bean centres"
     bpe = total / n
-    data = {"bpe_px": round(bpe, 3), "observations": n,
+    data = {"bpe_px": round(bpe, 3), "observations": n, "probe": probe,
             "pipeline_bpe_px": round(live_total / live_n, 3) if live_n else None}
-    detail = (f"{bpe:.1f} px reprojection error over {n} observations in {len(cap.samples)} frame sets"
-              f"{by}; the pipeline, dropping views over {r.reject_threshold_px:g} px, would report "
+    detail = (f"{bpe:.1f} px reprojection error over {n} observations ({probe}) in {len(cap.samples)} frame "
+              f"sets{by}; the pipeline, dropping views over {r.reject_threshold_px:g} px, would report "
               f"{live_total / live_n if live_n else float('nan'):.1f} px")
     if bpe > BPE_FAIL_PX:
         return Check("calibration.bpe", FAIL, f"drifted rig: {detail}",
