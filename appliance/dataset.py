@@ -336,13 +336,11 @@ def synth(out: Path, images: int, seed: int = 0, val_images: int = 300,
 
 
 def _read_labels(path: Path, w: int, h: int) -> list[Instance]:
-    out = []
-    for line in path.read_text().splitlines():
-        vals = np.array(line.split(), float)
-        cx, cy, bw, bh = vals[1:5] * (w, h, w, h)
-        box = np.array([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2])
-        out.append(Instance(int(vals[0]), box, vals[5:].reshape(-1, 3) * (w, h, 1)))
-    return out
+    """A label file's objects in pixels of a w x h image (evaluate.read_labels' parse)."""
+    from .evaluate import read_labels
+
+    o = read_labels(path, (h, w))
+    return [Instance(int(c), b, k) for c, b, k in zip(o.cls, o.box, o.kpts)]
 
 
 def crop_instances(insts: list[Instance], x0: int, y0: int, w: int, h: int,

@@ -25,14 +25,13 @@ Bad frames never raise: a frame that is not ``(H, W, 3)`` uint8 (any size), or
 a blank one (uniform: all black, all white), yields an empty list for that view, a warning in the log (once per view and
 reason) and a count in ``Detector.rejected``; the other views are detected as
 usual. A ModelError naming the file and what is wrong comes from the
-constructor (missing, corrupt or incompatible model) or from a failed inference
+constructor (missing, corrupt or incompatible model: ``onnx_model.py`` opens and
+checks it) or from a failed inference
 (e.g. a GPU out of memory), never a bare onnxruntime exception.
 """
 from __future__ import annotations
 
-import ast
 import logging
-import os
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,10 +41,10 @@ import cv2
 import numpy as np
 
 from .errors import ModelError
+from .onnx_model import make_session, read_model_info
 
 log = logging.getLogger(__name__)
 
-PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
 KEYPOINTS = ("jaw_a", "jaw_b", "wrist", "shaft")
 CLASSES = ("grasper", "bean")
 PAD_VALUE = 114
@@ -64,71 +63,6 @@ class Detection:
     box: np.ndarray
     keypoints: np.ndarray
     kpt_conf: np.ndarray
-
-
-@dataclass(frozen=True)
-class ModelInfo:
-    """What the model's metadata and graph say about it."""
-
-    path: Path
-    names: dict[int, str]
-    kpt_shape: tuple[int, int]
-    imgsz: tuple[int, int]          # (H, W) the model was exported at
-    stride: int
-    batch: int | None               # None: dynamic batch
-    dynamic: bool                   # input H, W may vary
-    input_name: str
-
-    @property
-    def nc(self) -> int:
-        return len(self.names)
-
-
-def _literal(meta: dict[str, str], key: str, path: Path):
-    try:
-        return ast.literal_eval(meta[key])
-    except KeyError:
-        return None
-    except (ValueError, SyntaxError):
-        raise ModelError(f"{path}: metadata {key!r} = {meta[key]!r} is not readable") from None
-
-
-def read_model_info(session, path: Path) -> ModelInfo:
-    """Read and check the Ultralytics metadata of an ONNX Runtime session."""
-    meta = session.get_modelmeta().custom_metadata_map
-    task = meta.get("task")
-    kpt_shape = _literal(meta, "kpt_shape", path)
-    if task != "pose" or kpt_shape is None:
-        raise ModelError(f"{path}: not a pose model (metadata task={task!r}, kpt_shape={kpt_shape!r}); "
-                         f"export a YOLOv8-Pose model with Ultralytics (appliance train --export)")
-    names = _literal(meta, "names", path)
-    if isinstance(names, (list, tuple)):
-        names = dict(enumerate(names))
-    if not isinstance(names, dict) or not names:
-        raise ModelError(f"{path}: metadata has no class names ('names')")
-    names = {int(k): str(v) for k, v in names.items()}
-    stride = int(_literal(meta, "stride", path) or 32)
-    imgsz = _literal(meta, "imgsz", path) or [640, 640]
-    imgsz = (int(imgsz), int(imgsz)) if isinstance(imgsz, int) else (int(imgsz[0]), int(imgsz[-1]))
-    inputs, outputs = session.get_inputs(), session.get_outputs()
-    if len(inputs) != 1 or len(outputs) < 1:
-        raise ModelError(f"{path}: expected one input and a [B, 4+nc+3K, A] output, "
-                         f"got {len(inputs)} input(s), {len(outputs)} output(s)")
-    ishape = inputs[0].shape
-    if len(ishape) != 4 or ishape[1] not in (3, "3"):
-        raise ModelError(f"{path}: input {inputs[0].name} has shape {ishape}, expected [B, 3, H, W]")
-    k, d = (int(x) for x in kpt_shape)
-    oshape = outputs[0].shape
-    want = 4 + len(names) + k * d
-    if len(oshape) != 3 or (isinstance(oshape[1], int) and oshape[1] != want):
-        raise ModelError(f"{path}: output {outputs[0].name} has shape {oshape}, expected "
-                         f"[B, {want}, A] for {len(names)} classes and kpt_shape [{k}, {d}]")
-    batch = ishape[0] if isinstance(ishape[0], int) else None
-    dynamic = not (isinstance(ishape[2], int) and isinstance(ishape[3], int))
-    if not dynamic:
-        imgsz = (ishape[2], ishape[3])
-    return ModelInfo(path=path, names=names, kpt_shape=(k, d), imgsz=imgsz, stride=stride,
-                     batch=batch, dynamic=dynamic, input_name=inputs[0].name)
 
 
 def rect_input(frame_hw: tuple[int, int], imgsz: tuple[int, int], stride: int) -> tuple[int, int]:
@@ -185,55 +119,6 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float, max_det: in
     return np.asarray(keep, dtype=np.int64)
 
 
-def _make_session(path: Path, providers: Sequence[str], threads: int, spin: bool,
-                  trt_shape: tuple[str, int, tuple[int, int]] | None = None):
-    """An ONNX Runtime session on the providers of ``providers`` that are present, in that order."""
-    import onnxruntime as ort
-
-    if not path.is_file():
-        raise ModelError(f"{path}: model file not found; set detector.model in the config or export "
-                         f"one with `appliance train --export {path}`")
-    unknown = [p for p in providers if p not in PROVIDERS]
-    if unknown:
-        raise ModelError(f"{path}: unknown execution provider(s) {unknown}; choose from {list(PROVIDERS)}")
-    available = ort.get_available_providers()
-    chosen = [p for p in providers if p in available]
-    if not chosen:
-        log.warning("none of the execution providers %s is available (have %s): using CPU",
-                    list(providers), available)
-        chosen = ["CPUExecutionProvider"]
-    opts = ort.SessionOptions()
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    opts.log_severity_level = 3
-    # The memory-pattern planner keeps one arena plan per batch size seen (5 views, 10 windows,
-    # ...): 26 MB more at 10 views, for no measurable speed (bench detector).
-    opts.enable_mem_pattern = False
-    if not spin:
-        # Idle pool threads otherwise busy-wait after each op; on 2 cores shared with capture and
-        # rendering that spinning costs more than it saves (measured: bench detector --ablation).
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    plist: list = []
-    for p in chosen:
-        if p == "TensorrtExecutionProvider" and trt_shape:
-            name, views, (h, w) = trt_shape
-            cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "easyvis" / "trt"
-            plist.append((p, {"trt_fp16_enable": True, "trt_engine_cache_enable": True,
-                              "trt_engine_cache_path": str(cache),
-                              "trt_profile_min_shapes": f"{name}:1x3x{h}x{w}",
-                              "trt_profile_opt_shapes": f"{name}:{views}x3x{h}x{w}",
-                              "trt_profile_max_shapes": f"{name}:{views}x3x{h}x{w}"}))
-        else:
-            plist.append(p)
-    try:
-        return ort.InferenceSession(str(path), sess_options=opts, providers=plist)
-    except Exception as exc:  # onnxruntime raises its own Fail/InvalidProtobuf/InvalidGraph types
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ModelError(f"{path}: not a readable ONNX model ({first[:300]})") from None
-
-
 class Detector:
     """YOLOv8-Pose on ONNX Runtime for V views per call.
 
@@ -267,7 +152,7 @@ class Detector:
         # read: read it with a CPU session first.
         trt = "TensorrtExecutionProvider" in providers and \
             "TensorrtExecutionProvider" in ort.get_available_providers()
-        self.session = _make_session(self.path, ["CPUExecutionProvider"] if trt else providers,
+        self.session = make_session(self.path, ["CPUExecutionProvider"] if trt else providers,
                                      int(threads), spin)
         self.info = info = read_model_info(self.session, self.path)
         if info.kpt_shape != tuple(kpt_shape):
@@ -287,7 +172,7 @@ class Detector:
             raise ModelError(f"{self.path}: model has a fixed input {info.imgsz}; windows of "
                              f"{self.window_hw} need a dynamic-shape export")
         if trt:
-            self.session = _make_session(self.path, providers, int(threads), spin,
+            self.session = make_session(self.path, providers, int(threads), spin,
                                          trt_shape=(info.input_name, max_views, self.input_hw))
         self.provider = self.session.get_providers()[0]
         self.names = info.names
@@ -559,10 +444,3 @@ def _merge(first: Detection, cands: list[Detection], x0: int, y0: int, ww: int, 
         a.setflags(write=False)
     return Detection(0, first.score, b, kp, conf)
 
-
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    iw = min(a[2], b[2]) - max(a[0], b[0])
-    ih = min(a[3], b[3]) - max(a[1], b[1])
-    inter = max(iw, 0.0) * max(ih, 0.0)
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0

@@ -38,7 +38,6 @@ class GuidedStage:
         self._force_full = True
         self._beans: list[list[Detection]] = [[] for _ in range(len(rig))]
         self._heads: list[np.ndarray] = []        # per tool (V, 2) window centres, NaN = not in view
-        self._last_found: list[int] = []
         self._sizes = np.array([c.size for c in rig.cameras], float)   # (V, 2) width, height
 
     # -- the schedule ----------------------------------------------------------------------------
@@ -81,7 +80,6 @@ class GuidedStage:
         radius = self.merge * min(ww, wh)
         for v in range(len(out)):
             out[v] = _dedupe_tools(out[v], radius)
-        self._last_found = seen
         if any(n < self.min_views for n in seen):
             self._force_full = True
         return out
@@ -105,7 +103,6 @@ class GuidedStage:
         if len(heads) < len(self._heads) or (self._heads and not heads):
             self._force_full = True                         # a tool was lost: look everywhere
         self._heads = heads
-
 
     def _same_tool(self, a: np.ndarray, b: np.ndarray) -> bool:
         """Two tracked tools whose heads project within the merge radius in most common views

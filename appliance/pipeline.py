@@ -176,10 +176,9 @@ class Pipeline:
 
     def status(self) -> StatsMessage:
         snap = self.stats.snapshot(self.cfg.box, getattr(self.detector, "provider", ""))
-        passes = {k: getattr(self.detector, f"{k}_passes") for k in ("full", "window")
-                  if hasattr(self.detector, f"{k}_passes")}
-        return StatsMessage(**snap, detector_passes={("windows" if k == "window" else k): v
-                                                     for k, v in passes.items()})
+        passes = {name: getattr(self.detector, attr) for name, attr in
+                  (("full", "full_passes"), ("windows", "window_passes")) if hasattr(self.detector, attr)}
+        return StatsMessage(**snap, detector_passes=passes)
 
     # -- the loop ----------------------------------------------------------------
     def run(self, duration_s: float | None = None, on_second=None) -> None:
