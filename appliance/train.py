@@ -78,7 +78,9 @@ def train(data: Path, run: Path, hours: float = 1.5, epochs: int = 100, imgsz: i
         model.train(resume=True)
     else:
         model = YOLO(str(init), task="pose") if init else YOLO(str(model_yaml(run, scale)), task="pose")
-        extra = {} if lr0 is None else {"lr0": lr0, "warmup_epochs": 0}
+        # Ultralytics' optimizer "auto" ignores lr0 (it picks MuSGD at 0.01 for runs this
+        # long), so a given lr0 names that same optimizer explicitly for it to take effect.
+        extra = {} if lr0 is None else {"lr0": lr0, "optimizer": "MuSGD", "warmup_epochs": 0}
         model.train(data=str(data / "data.yaml"), epochs=epochs, time=hours or None, imgsz=imgsz,
                     batch=batch, workers=workers, device="cpu", project=str(run), name="train",
                     exist_ok=True, plots=False, amp=False, seed=seed, deterministic=False,

@@ -121,10 +121,13 @@ class Triangulation:
 
 def triangulate_robust(P: np.ndarray, uv: np.ndarray, weights: np.ndarray | None = None,
                        threshold_px: float = 8.0, min_views: int = 2) -> Triangulation:
-    """DLT with view rejection: while a point's worst reprojection error exceeds
-    ``threshold_px``, drop the one view whose removal best fits the rest (leave-
-    one-out: a single bad view can pull the all-view solution so far that a good
-    view shows the largest error), keeping at least ``min_views``."""
+    """DLT with view rejection. A point whose all-view solution reprojects more than
+    ``threshold_px`` from some view is solved again from every pair of its views (one
+    batched DLT); the pair that the most views agree with (within the threshold; then
+    the least clipped error) names the inliers, which are solved together and checked
+    once more. Greedy one-view-at-a-time removal cannot do this: with two bad views,
+    dropping either leaves the other as the worst, so it cannot tell them from good
+    ones. At least ``min_views`` are kept (the best-fitting, if fewer agree)."""
     P, uv, w = _check(P, uv, weights)
     if min_views < 2:
         raise GeometryError(f"min_views must be at least 2, got {min_views}")
@@ -132,38 +135,61 @@ def triangulate_robust(P: np.ndarray, uv: np.ndarray, weights: np.ndarray | None
     used = np.all(np.isfinite(uv), axis=-1)
     if w is not None:
         used &= np.isfinite(w) & (w > 0)
-
-    def solve(mask):
-        return dlt(P, np.where(mask[..., None], uv, np.nan), w)
-
-    def worst(X, mask):
-        err = np.linalg.norm(project(P, X) - uv, axis=-1)
-        return np.where(mask, err, -np.inf).max(axis=0)
-
-    X = solve(used)
-    for _ in range(max(0, V - min_views)):
-        bad = (worst(X, used) > threshold_px) & (used.sum(axis=0) > min_views)
-        if not bad.any():
-            break
+    X = dlt(P, np.where(used[..., None], uv, np.nan), w)
+    err = _errors(P, X, uv)
+    bad = (np.where(used, err, -np.inf).max(axis=0) > threshold_px) & (used.sum(axis=0) > min_views)
+    if bad.any():
         idx = np.nonzero(bad)[0]
-        best_err = np.full(len(idx), np.inf)
-        best_view = np.zeros(len(idx), int)
-        sub = used[:, idx]
-        for v in range(V):
-            trial = sub.copy()
-            trial[v] = False
-            Xt = dlt(P[:, :, :], np.where(trial[..., None], uv[:, idx], np.nan),
-                     None if w is None else w[:, idx])
-            e = np.linalg.norm(project(P, Xt) - uv[:, idx], axis=-1)
-            e = np.where(trial, e, -np.inf).max(axis=0)
-            e[~sub[v]] = np.inf
-            better = e < best_err
-            best_err[better], best_view[better] = e[better], v
-        used[best_view, idx] = False
-        X = solve(used)
-    err = np.linalg.norm(project(P, X) - uv, axis=-1)
+        used[:, idx] = _consensus(P, uv[:, idx], None if w is None else w[:, idx], used[:, idx],
+                                  threshold_px, min_views)
+        X[idx] = dlt(P, np.where(used[:, idx, None], uv[:, idx], np.nan), None if w is None else w[:, idx])
+        err[:, idx] = _errors(P, X[idx], uv[:, idx])
     err[~np.all(np.isfinite(uv), axis=-1)] = np.nan
     return Triangulation(X=X, used=used & np.isfinite(X[:, 0])[None, :], error_px=err)
+
+
+def _errors(P: np.ndarray, X: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(V, N) reprojection distance of (N, 3) points from (V, N, 2) observations."""
+    return np.linalg.norm(project(P, X) - uv, axis=-1)
+
+
+@functools.lru_cache(maxsize=16)
+def _pairs(V: int) -> np.ndarray:
+    return np.array([(i, j) for i in range(V) for j in range(i + 1, V)])
+
+
+def _consensus(P, uv, w, seen, threshold_px: float, min_views: int) -> np.ndarray:
+    """(V, n) inlier views of n points: the best-supported two-view hypothesis, refit."""
+    V, n = seen.shape
+    pairs = _pairs(V)                                           # (H, 2)
+    H = len(pairs)
+    mask = np.zeros((H, V, n), bool)
+    mask[np.arange(H), pairs[:, 0]] = True
+    mask[np.arange(H), pairs[:, 1]] = True
+    mask &= seen[None]
+    mask = mask.transpose(1, 0, 2).reshape(V, H * n)            # (V, H*n): hypothesis h, point j
+    uv_h = np.tile(uv, (1, H, 1))
+    Xh = dlt(P, np.where(mask[..., None], uv_h, np.nan), None if w is None else np.tile(w, (1, H)))
+    err = _errors(P, Xh, uv_h).reshape(V, H, n)
+    err = np.where(seen[:, None], np.nan_to_num(err, nan=np.inf), np.inf)
+    inl = err <= threshold_px
+    score = inl.sum(axis=0) - np.minimum(err, threshold_px).sum(axis=0) / (threshold_px * (V + 1))
+    score[~np.isfinite(Xh[:, 0]).reshape(H, n)] = -np.inf
+    best = np.argmax(score, axis=0)                             # (n,)
+    cols = np.arange(n)
+    inliers = inl[:, best, cols]                                 # (V, n)
+    # refit on the inliers; views within the threshold of the refit are the answer
+    Xr = dlt(P, np.where(inliers[..., None], uv, np.nan), w)
+    e = np.where(seen, np.nan_to_num(_errors(P, Xr, uv), nan=np.inf), np.inf)
+    ok = np.isfinite(Xr[:, 0])
+    refit = e <= threshold_px
+    keep = np.where(ok & (refit.sum(axis=0) >= inliers.sum(axis=0)), refit, inliers)
+    short = keep.sum(axis=0) < min_views
+    if short.any():  # too few agree: keep the best-fitting min_views of the hypothesis
+        e_best = err[:, best, cols]
+        rank = np.argsort(np.argsort(e_best, axis=0), axis=0)
+        keep[:, short] = (rank < min_views)[:, short] & seen[:, short]
+    return keep
 
 
 def shaft_direction(rays_wrist: np.ndarray, rays_shaft: np.ndarray,

@@ -143,3 +143,19 @@ def test_ten_view_rig(points):
     rig10 = sim_rig(["left", "right"])
     X, _ = points
     assert np.abs(rig10.triangulate(rig10.project(X)) - X).max() < 1e-6
+
+
+def test_rejection_drops_each_points_own_bad_views(points):
+    """10 views, every point with its own two corrupted views (the batched leave-one-out
+    trials must keep each point's choice apart from the others')."""
+    rig10 = sim_rig(["left", "right"])
+    X, _ = points
+    X = X[:60]
+    uv = rig10.project(X) + np.random.default_rng(5).normal(0, 0.3, (10, 60, 2))
+    bad = np.zeros((10, 60), bool)
+    for n in range(60):
+        bad[[n % 10, (3 * n + 1) % 10], n] = True
+    uv[bad] += np.array([30.0, -22.0])
+    tri = triangulate_robust(rig10.P, rig10.undistort(uv), threshold_px=5.0)
+    assert np.array_equal(tri.used, ~bad)
+    assert np.linalg.norm(tri.X - X, axis=1).max() < 1.0
