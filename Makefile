@@ -37,14 +37,14 @@ model: train-env
 	.venv-train/bin/appliance dataset synth --out runs/dataset --images 3000 --seed 0
 	.venv-train/bin/appliance train --data runs/dataset --run runs/train-t --hours 1.5 --scale t
 	.venv-train/bin/appliance train --data runs/dataset --run runs/train-head --hours 0.45 \
-	    --init runs/train-t/train/weights/best.pt --lr0 0.004
+	    --init runs/train-t/train/weights/best.pt
 	.venv-train/bin/appliance dataset relabel --src runs/dataset --out runs/dataset-h2
 	.venv-train/bin/appliance dataset crops --data runs/dataset-h2 --images 2000 --seed 0
 	.venv-train/bin/appliance train --data runs/dataset-h2 --run runs/train-m5 --epochs 2 --hours 0 \
-	    --init runs/train-head/train/weights/best.pt --lr0 0.005
+	    --init runs/train-head/train/weights/best.pt
 	.venv-train/bin/appliance dataset crops --data runs/dataset-h2 --images 1500 --seed 7
 	.venv-train/bin/appliance train --data runs/dataset-h2 --run runs/train-m6 --epochs 2 --hours 0 \
-	    --init runs/train-m5/train/weights/last.pt --lr0 0.004
+	    --init runs/train-m5/train/weights/last.pt
 	.venv-train/bin/appliance dataset order-jaws --data runs/dataset-h2
 	.venv-train/bin/appliance train --data runs/dataset-h2 --run runs/train-m7 --hours 1.25 \
-	    --init runs/train-m6/train/weights/last.pt --lr0 0.004 --export models/easyvis-pose.onnx
+	    --init runs/train-m6/train/weights/last.pt --export models/easyvis-pose.onnx

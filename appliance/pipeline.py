@@ -157,7 +157,11 @@ class Pipeline:
         self.stats.time("publish", (t2 - t1) * 1e3)
         now = time.monotonic_ns()
         frame_ms = (now - item.started_ns) / 1e6
-        level = self.degrader.update(frame_ms)
+        # The render levels are judged on the render stage's own time: rendering less only
+        # helps when rendering is what cannot keep the budget. A slow detect is already met by
+        # dropping stale frame sets; degrading the render then only showed the display half
+        # the frames at half size (bench pipeline: 166 views published for 322 poses).
+        level = self.degrader.update((t2 - t0) * 1e3)
         self.stats.level = level
         self.stats.frame_done((now - item.fs.capture_ns) / 1e6, item.rec.bpe_px,
                               frame_ms > self.cfg.pipeline.budget_ms)

@@ -5,9 +5,10 @@ direction, rolled so the jaws open in the plane of the two jaw tips, opened to
 the measured angle. The background is the simulated box, or any mesh trimesh
 loads (e.g. an offline SfM/MVS reconstruction of the real box).
 
-Degrade levels, in the order the loop applies them when a frame runs over
-budget: 0 every viewpoint at full size; 1 only the first viewpoint; 2 the first
-at half resolution; 3 the first at half resolution, every other frame.
+Degrade levels, in the order the loop applies them when rendering and publishing
+a frame's views takes longer than the frame budget: 0 every viewpoint at full
+size; 1 only the first viewpoint; 2 the first at half resolution; 3 the first at
+half resolution, every other frame.
 """
 from __future__ import annotations
 

@@ -1,6 +1,7 @@
 """The loop on the fake array with the oracle detector: it keeps its rate and says
 what happened when views stop, detections vanish or a display sends nonsense."""
 import socket
+import time
 
 import numpy as np
 import pytest
@@ -9,6 +10,7 @@ from appliance.config import parse_config
 from appliance.pipeline import Pipeline
 from appliance.runtime import render_clip
 from appliance.schema import ControlMessage
+from appliance.stats import Degrader
 
 
 def _port():
@@ -106,3 +108,30 @@ def test_guided_model_run_reports_its_passes(cfg, clip):
 
     assert f"(full {passes['full']} windows {passes['windows']})" in LoopStats(p.rig.names).line(s.model_dump())
     assert p.errors == []
+
+
+def test_a_slow_detect_does_not_degrade_the_render(cfg, clip):
+    """Over budget because detect is slow (60 ms a frame set, budget 33 ms): stale frame
+    sets are dropped, and every processed one is still rendered, at full size."""
+    p = Pipeline(cfg, clip=clip)
+    fast = p.detector.detect_frameset
+    p.detector.detect_frameset = lambda fs: (time.sleep(0.06), fast(fs))[1]
+    poses, views = [], []
+    p.publisher = type("Capture", (), {"publish_pose": lambda self, m: poses.append(m) or True,
+                                       "publish_view": lambda self, n, j, meta: views.append(meta) or True})()
+    p.run(duration_s=3.0)
+    s = p.status()
+    assert s.deadline_misses > 10 and s.frames_dropped > 10
+    assert s.degrade_level == 0
+    assert {(v.width, v.height) for v in views} == {(640, 480)}
+    assert len(views) >= len(poses) - 2
+
+
+def test_degrader_levels():
+    d = Degrader(budget_ms=30.0)
+    assert [d.update(40.0) for _ in range(7)] == [0, 0, 1, 1, 1, 2, 2]
+    assert d.update(20.0) == 2               # under budget, but not under 60 % of it
+    assert [d.update(10.0) for _ in range(60)][-2:] == [2, 1]
+    d.update(40.0)
+    d.update(10.0)                           # an interruption restarts the count
+    assert d.update(40.0) == 1
