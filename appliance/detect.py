@@ -134,8 +134,10 @@ class Detector:
                  max_det: int = 100, max_views: int = 8, kpt_shape: tuple[int, int] = (4, 3),
                  names: Sequence[str] | None = CLASSES, spin: bool = False, blank_range: int = 8,
                  refine: bool = False, refine_min_score: float | None = None,
-                 refine_max_per_view: int = 4, window_hw: tuple[int, int] | None = None) -> None:
+                 refine_max_per_view: int = 4, window_hw: tuple[int, int] | None = None,
+                 max_batch: int = 0) -> None:
         self.path = Path(model)
+        self.max_batch = int(max_batch)  # 0: all views in one call
         self.conf_threshold = float(conf_threshold)
         self.iou_threshold = float(iou_threshold)
         self.max_det = int(max_det)
@@ -192,7 +194,7 @@ class Detector:
         """From an ``appliance.config.Detector`` section; ``resolve`` maps the model path (cfg.resolve)."""
         return cls(resolve(cfg.model), providers=list(cfg.providers), conf_threshold=cfg.conf_threshold,
                    iou_threshold=cfg.iou_threshold, threads=cfg.threads, refine=cfg.refine,
-                   window_hw=tuple(cfg.window) if cfg.window else None,
+                   window_hw=tuple(cfg.window) if cfg.window else None, max_batch=cfg.max_batch,
                    **({"input_hw": tuple(cfg.input)} if cfg.input else {}), **kwargs)
 
     def __repr__(self) -> str:
@@ -226,7 +228,7 @@ class Detector:
         if self._batch.shape[0] < n:
             self._batch = np.full((n, 3, *self.input_hw), PAD_VALUE / 255.0, np.float32)
             self._slot_hw = [None] * n
-            self._bound = {k: b for k, b in self._bound.items() if k[0] != "frames"}
+            self._bound = {k: b for k, b in self._bound.items() if k[0].split("@")[0] != "frames"}
         return self._batch
 
     def _fill(self, slot: int, image: np.ndarray) -> Letterbox:
@@ -319,7 +321,7 @@ class Detector:
             return result
         if self._windows.shape[0] < len(slots) or self._windows.shape[2:] != (wh, ww):
             self._windows = np.empty((max(len(slots), self._windows.shape[0]), 3, wh, ww), np.float32)
-            self._bound = {k: b for k, b in self._bound.items() if k[0] != "windows"}
+            self._bound = {k: b for k, b in self._bound.items() if k[0].split("@")[0] != "windows"}
         for slot, (_, v, x0, y0) in enumerate(slots):
             win = images[v][y0:y0 + wh, x0:x0 + ww]
             np.multiply(win[:, :, ::-1].transpose(2, 0, 1), np.float32(1 / 255.0),
@@ -338,6 +340,12 @@ class Detector:
         import onnxruntime as ort
 
         batch = (self._batch if source is None else source)[:n]
+        if self.max_batch and n > self.max_batch:
+            # ONNX Runtime's arena keeps the largest call's activations for good: 10 views in
+            # two calls of 5 hold half of it, at the same speed on CPU.
+            m = self.max_batch
+            return np.concatenate([self._infer(min(m, n - i), batch[i:], f"{key}@{i}")
+                                   for i in range(0, n, m)])
         b = self.info.batch
         if b is not None and b != n:
             # A fixed-batch export: run it in chunks of its batch size.

@@ -453,3 +453,23 @@ def test_from_config_sizes(fixed, tmp_path):
     assert det.input_hw == (192, 256) and det.window_hw == (160, 224) and det.refine
     with pytest.raises(ConfigError, match=r"detector.window: .*multiples of 32"):
         parse_config({"detector": {"window": [150, 224]}})
+
+
+def test_real_model_in_chunks_equals_one_batch(real, real_model):
+    """max_batch splits a frame set's views (and windows) into several calls: same detections,
+    also on the next frame set (the chunks' bound buffers are reused, not stale)."""
+    from appliance.config import parse_config
+    from appliance.runtime import render_clip
+
+    clip = render_clip(parse_config({"source": {"fake": {"clip_frames": 2}}}))
+    chunked = Detector(real_model, threads=2, max_batch=2)
+    for jpegs in clip.jpegs:
+        frames = [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in jpegs]
+        one, parts = real.detect(frames), chunked.detect(frames)
+        assert sum(map(len, one)) > 0
+        wins = [(v, 320.0, 240.0) for v in range(len(frames))]
+        for a_view, b_view in zip(one + [w[2] for w in real.detect_windows(frames, wins)],
+                                  parts + [w[2] for w in chunked.detect_windows(frames, wins)]):
+            assert [d.cls for d in a_view] == [d.cls for d in b_view]
+            for x, y in zip(a_view, b_view):
+                np.testing.assert_allclose(x.keypoints, y.keypoints, atol=0.05)

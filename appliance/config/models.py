@@ -17,6 +17,9 @@ class Detector(Strict):
     iou_threshold: float = Field(0.6, gt=0, lt=1)
     kpt_conf_threshold: float = Field(0.3, ge=0, lt=1)
     threads: int = Field(2, ge=1, le=64)
+    # at most this many images per inference call (0: all views in one). ONNX Runtime keeps the
+    # largest call's activations, so 5 at a time caps that memory at a 5-view frame set's.
+    max_batch: int = Field(0, ge=0, le=64)
     # second pass on a native-resolution window around each grasper (detect.py)
     refine: bool = True
     # network input [H, W] of the full pass (multiples of 32; empty: the frame letterboxed into
