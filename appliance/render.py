@@ -85,6 +85,7 @@ class NovelViews:
         self.viewpoints: list[Viewpoint] = list(cfg.viewpoints)
         self._lock = threading.Lock()
         self._renderers: dict[tuple[int, int], Renderer] = {}
+        self._static: dict[str, tuple[tuple, object]] = {}  # viewpoint -> (its pose and size, box layer)
         self._frame = 0
 
     def _renderer(self, w: int, h: int) -> Renderer:
@@ -117,8 +118,19 @@ class NovelViews:
         out = []
         for vp in vps:
             cam = viewpoint_camera(vp, scale)
-            out.append((vp.name, self._renderer(*cam.size).render(scene, cam, self.look).image))
+            r = self._renderer(*cam.size)
+            out.append((vp.name, r.render(scene, cam, self.look, static=self._static_layer(vp, cam, r)).image))
         return out
+
+    def _static_layer(self, vp: Viewpoint, cam: Camera, renderer: Renderer):
+        """The box from this viewpoint, drawn again only when the viewpoint moves or resizes."""
+        key = (tuple(vp.eye), tuple(vp.target), tuple(vp.up), vp.fov_deg, cam.size)
+        cached = self._static.get(vp.name)
+        if cached is None or cached[0] != key:
+            if cached is not None:
+                cached[1].release()
+            cached = self._static[vp.name] = (key, renderer.static_layer(cam, self.look))
+        return cached[1]
 
     def backproject(self, rec: Reconstruction, cameras: list[Camera], images: list[np.ndarray | None],
                     alpha: float = 0.6) -> list[tuple[str, np.ndarray]]:

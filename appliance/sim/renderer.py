@@ -105,6 +105,7 @@ class Renderer:
         self._ids = self.ctx.texture((width, height), 1, dtype="f1")
         self._depth = self.ctx.depth_renderbuffer((width, height))
         self.fbo = self.ctx.framebuffer([self._color, self._ids], self._depth)
+        self._ids_fbo = self.ctx.framebuffer([self._ids])
         self._vaos: dict[str, moderngl.VertexArray] = {}
         for name in ("shaft", "marker_band", "wrist", "jaw", "jaw_tip", "bean", "cup", "floor", "walls"):
             self._vaos[name] = self._upload(getattr(meshes, name)())
@@ -135,7 +136,7 @@ class Renderer:
             self._floors[kind] = tex
         return self._floors[kind]
 
-    def _draw(self, name: str, model: np.ndarray, vp: np.ndarray, color, obj_id: int,
+    def _draw_mesh(self, name: str, model: np.ndarray, vp: np.ndarray, color, obj_id: int,
               shininess: float = 0.0, tex: moderngl.Texture | None = None) -> None:
         p = self.prog
         p["mvp"].write((vp @ model).T.astype("f4").tobytes())
@@ -151,9 +152,31 @@ class Renderer:
         p["obj_id"].value = float(obj_id)
         self._vaos[name].render()
 
+    def static_layer(self, camera: Camera, look: Look = Look(),
+                     cups_mm: tuple[tuple[float, float], ...] = Scene((), ()).cups_mm) -> moderngl.Framebuffer:
+        """The box alone (the background mesh, or floor, walls and cups) as seen by ``camera``,
+        colour and depth, for ``render(static=...)`` to start from while the camera stays.
+        On llvmpipe the box's lit, textured pixels are most of a frame's cost."""
+        size = (self.width, self.height)
+        fbo = self.ctx.framebuffer([self.ctx.texture(size, 4), self.ctx.texture(size, 1, dtype="f1")],
+                                   self.ctx.depth_renderbuffer(size))
+        self._draw(Scene((), (), cups_mm=cups_mm), camera, look, True, fbo)
+        return fbo
+
     def render(self, scene: Scene, camera: Camera, look: Look = Look(),
-               draw_box: bool = True) -> View:
-        """Render ``scene`` as seen by ``camera`` (its K, R, t; its size must match)."""
+               draw_box: bool = True, static: moderngl.Framebuffer | None = None) -> View:
+        """Render ``scene`` as seen by ``camera`` (its K, R, t; its size must match). ``static``:
+        a ``static_layer`` of this camera and look to draw the moving parts over (the box's
+        pixels then read id 0)."""
+        self._draw(scene, camera, look, draw_box, self.fbo, static)
+        rgb = np.frombuffer(self.fbo.read(components=3, attachment=0), np.uint8)
+        ids = np.frombuffer(self.fbo.read(components=1, attachment=1), np.uint8)
+        rgb = rgb.reshape(self.height, self.width, 3)[::-1, :, ::-1]
+        ids = ids.reshape(self.height, self.width)[::-1]
+        return View(np.ascontiguousarray(rgb), np.ascontiguousarray(ids))
+
+    def _draw(self, scene: Scene, camera: Camera, look: Look, draw_box: bool,
+              fbo: moderngl.Framebuffer, static: moderngl.Framebuffer | None = None) -> None:
         if tuple(camera.size) != (self.width, self.height):
             raise RenderError(f"camera {camera.name!r} is {camera.size[0]}x{camera.size[1]} but "
                               f"this renderer draws {self.width}x{self.height}")
@@ -161,11 +184,18 @@ class Renderer:
         V[:3, :3], V[:3, 3] = camera.R, camera.t
         vp = gl_projection(camera.K, self.width, self.height) @ _CV_TO_GL @ V
         ctx = self.ctx
-        self.fbo.use()
+        fbo.use()
         ctx.viewport = (0, 0, self.width, self.height)
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.disable(moderngl.CULL_FACE)
-        self.fbo.clear(0.0, 0.0, 0.0, 1.0, depth=1.0)
+        if static is not None:
+            # the blit copies colour and depth, and the colour into every attachment: clear the ids
+            ctx.copy_framebuffer(fbo, static)
+            self._ids_fbo.clear(0.0, 0.0, 0.0, 0.0)
+            fbo.use()
+            draw_box = False
+        else:
+            fbo.clear(0.0, 0.0, 0.0, 1.0, depth=1.0)
         p = self.prog
         p["light_dir"].value = tuple(float(v) for v in look.light_dir)
         p["eye"].value = tuple(float(v) for v in camera.center)
@@ -174,38 +204,34 @@ class Renderer:
         eye4 = np.eye(4)
         if draw_box:
             if self.background is not None:
-                self._draw("background", eye4, vp, (0.6, 0.6, 0.6), ID_BOX)
+                self._draw_mesh("background", eye4, vp, (0.6, 0.6, 0.6), ID_BOX)
             else:
-                self._draw("floor", eye4, vp, (1, 1, 1), ID_BOX,
+                self._draw_mesh("floor", eye4, vp, (1, 1, 1), ID_BOX,
                            tex=self._floor_texture(look.floor_texture))
                 # walls face inwards: culling their back faces lets a viewpoint outside
                 # the box look in through the near wall
                 ctx.enable(moderngl.CULL_FACE)
-                self._draw("walls", eye4, vp, look.wall_color, ID_BOX)
+                self._draw_mesh("walls", eye4, vp, look.wall_color, ID_BOX)
                 ctx.disable(moderngl.CULL_FACE)
                 for cx, cy in scene.cups_mm:
                     T = np.eye(4)
                     T[:2, 3] = (cx, cy)
-                    self._draw("cup", T, vp, look.cup_color, ID_CUP, shininess=20)
+                    self._draw_mesh("cup", T, vp, look.cup_color, ID_CUP, shininess=20)
         for b, bean in enumerate(scene.beans):
-            self._draw("bean", bean.transform(), vp, bean.color, ID_BEAN0 + b, shininess=30)
+            self._draw_mesh("bean", bean.transform(), vp, bean.color, ID_BEAN0 + b, shininess=30)
         for t, g in enumerate(scene.graspers):
             T = g.transform()
             base = ID_TOOL0 + 10 * t
-            self._draw("shaft", T, vp, look.tool_color, base + PART_SHAFT, shininess=40)
-            self._draw("wrist", T, vp, look.jaw_color, base + PART_WRIST, shininess=60)
+            self._draw_mesh("shaft", T, vp, look.tool_color, base + PART_SHAFT, shininess=40)
+            self._draw_mesh("wrist", T, vp, look.jaw_color, base + PART_WRIST, shininess=60)
             for J in meshes.jaw_transforms(g.opening_deg):
-                self._draw("jaw", T @ J, vp, look.jaw_color, base + PART_JAW, shininess=60)
-                self._draw("jaw_tip", T @ J, vp, look.jaw_color, base + PART_TIP, shininess=60)
+                self._draw_mesh("jaw", T @ J, vp, look.jaw_color, base + PART_JAW, shininess=60)
+                self._draw_mesh("jaw_tip", T @ J, vp, look.jaw_color, base + PART_TIP, shininess=60)
             if scene.marker:
-                self._draw("marker_band", T, vp, look.marker_color, base + PART_MARKER, shininess=10)
-        rgb = np.frombuffer(self.fbo.read(components=3, attachment=0), np.uint8)
-        ids = np.frombuffer(self.fbo.read(components=1, attachment=1), np.uint8)
-        rgb = rgb.reshape(self.height, self.width, 3)[::-1, :, ::-1]
-        ids = ids.reshape(self.height, self.width)[::-1]
-        return View(np.ascontiguousarray(rgb), np.ascontiguousarray(ids))
+                self._draw_mesh("marker_band", T, vp, look.marker_color, base + PART_MARKER, shininess=10)
 
     def release(self) -> None:
         self.fbo.release()
+        self._ids_fbo.release()
         for v in self._vaos.values():
             v.release()
