@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import load_config
-from .reconstruct import BEAN, GRASPER, Reconstructor
+from .reconstruct import BEAN, GRASPER, Reconstructor, oriented, through_port
 from .triangulate import shaft_direction, triangulate_robust
 
 
@@ -55,12 +55,13 @@ def _collect(rig, clip, detect, kpt_conf: float):
     return tools, beans
 
 
-def _score(rig, views, tools, beans, threshold_px):
+def _score(rig, views, tools, beans, threshold_px, ports=(), port_max_deg=30.0):
     sub = rig.subset([rig.names[v] for v in views])
     W, H = rig[0].size
     out = {}
     d_tool, d_bean = [], []
-    err = {"wrist": [], "jaw": [], "bean": [], "shaft_deg": [], "jaw_angle_deg": []}
+    err = {"wrist": [], "jaw": [], "bean": [], "shaft_deg": [], "shaft_port_deg": [], "jaw_angle_deg": []}
+    ports = np.asarray(ports, float).reshape(-1, 3)
     if tools:
         uv = np.stack([t[0][list(views)] for t in tools], axis=1)  # (k, T, 4, 2)
         w = np.stack([t[1][list(views)] for t in tools], axis=1)   # (k, T, 4)
@@ -86,6 +87,9 @@ def _score(rig, views, tools, beans, threshold_px):
                 u = shaft_direction(rw, ra)
                 if np.isfinite(u).all():
                     err["shaft_deg"].append(np.degrees(np.arccos(min(1.0, abs(u @ tools[n][4])))))
+                    if len(ports):  # what the daemon publishes when the config gives the ports
+                        up, _ = through_port(X[n, 2], oriented(u, X[n]), ports, port_max_deg)
+                        err["shaft_port_deg"].append(np.degrees(np.arccos(min(1.0, abs(up @ tools[n][4])))))
             if np.isfinite(X[n, :3]).all():
                 da, db = X[n, 0] - X[n, 2], X[n, 1] - X[n, 2]
                 ang = np.degrees(np.arccos(np.clip(da @ db / np.linalg.norm(da) / np.linalg.norm(db), -1, 1)))
@@ -122,8 +126,7 @@ def _daemon_detection(cfg, clip, rig):
     stage = build_detector(cfg.model_copy(update={"detector": cfg.detector.model_copy(update={"type": "onnx"})}),
                            rig=rig)
     r = cfg.reconstruct
-    rec = Reconstructor(rig, r.reject_threshold_px, r.min_views, r.association_threshold_px,
-                        cfg.detector.kpt_conf_threshold)
+    rec = Reconstructor.from_config(rig, cfg)
     tracker = Tracker(r.smoothing, r.one_euro_min_cutoff_hz, r.one_euro_beta, r.hold_ms)
 
     class Frames:
@@ -159,15 +162,16 @@ def evaluate(config: str | None, frames: int, detector: str, noise_px: float, pe
     if detector != "oracle":
         detect = _daemon_detection(cfg, clip, rig)
     tools, beans = _collect(rig, clip, detect, cfg.detector.kpt_conf_threshold)
+    ports = (cfg.reconstruct.ports, cfg.reconstruct.port_max_deg)
     t1 = time.perf_counter()
     V = len(rig)
     table = {}
     for k in range(2, V + 1):
-        rows = [_score(rig, c, tools, beans, threshold_px) for c in itertools.combinations(range(V), k)]
+        rows = [_score(rig, c, tools, beans, threshold_px, *ports) for c in itertools.combinations(range(V), k)]
         table[k] = {key: (float(np.mean([r[key] for r in rows if r[key] is not None]))
                           if any(r[key] is not None for r in rows) else None) for key in rows[0]}
         table[k]["combinations"] = len(rows)
-    one_array = _score(rig, tuple(range(5)), tools, beans, threshold_px)
+    one_array = _score(rig, tuple(range(5)), tools, beans, threshold_px, *ports)
     return {"detector": detector if detector != "oracle" else f"oracle (noise {noise_px} px)",
             "perturbation": {"rot_deg": perturb_deg, "trans_mm": perturb_mm},
             "frames": frames, "tool_instances": len(tools), "bean_instances": len(beans),
@@ -180,12 +184,14 @@ def format_table(res: dict) -> str:
     lines = [f"Reconstruction on the simulator: {res['detector']}, calibration perturbed by "
              f"{res['perturbation']['rot_deg']} deg / {res['perturbation']['trans_mm']} mm, "
              f"{res['tool_instances']} grasper and {res['bean_instances']} bean instances",
-             "views  BPE_PD bean grasper   avg   BPE_PPw  BPE_PPh | 3D median mm: wrist   jaw  bean | shaft deg | jaw angle deg"]
+             "views  BPE_PD bean grasper   avg   BPE_PPw  BPE_PPh | 3D median mm: wrist   jaw  bean | "
+             "shaft deg: eq. 1-2  port | jaw angle deg"]
     rows = list(res["per_views"].items())[::-1] + [("5 (one array)", res["one_array_5_views"])]
     for k, r in rows:
         lines.append(f"{str(k):>5} {f(r['BPE_PD_bean'])} {f(r['BPE_PD_grasper'])} {f(r['BPE_PD'])} "
                      f"{f(r['BPE_PPw'], True)} {f(r['BPE_PPh'], True)} |        {f(r['wrist_median'])} "
-                     f"{f(r['jaw_median'])} {f(r['bean_median'])} | {f(r['shaft_deg_median'])} | "
+                     f"{f(r['jaw_median'])} {f(r['bean_median'])} |         {f(r['shaft_deg_median'])} "
+                     f"{f(r['shaft_port_deg_median'])} | "
                      f"{f(r['jaw_angle_deg_median'])}")
     return "\n".join(lines)
 

@@ -20,7 +20,8 @@ def pose_message(box: str, fs, rec: Reconstruction, cameras: list[str]) -> PoseM
     tools = [ToolPose(track_id=t.track_id, keypoints_mm=[_vec(k) for k in t.keypoints_mm],
                       views_used=[[cameras[v] for v in np.nonzero(u)[0]] for u in t.used],
                       bpe_px=[_num(b) for b in t.bpe_px], shaft_direction=_vec(t.shaft_dir),
-                      jaw_angle_deg=_num(t.jaw_angle_deg), held=t.held) for t in rec.tools]
+                      jaw_angle_deg=_num(t.jaw_angle_deg), held=t.held,
+                      port_mm=_vec(t.port_mm)) for t in rec.tools]
     beans = [BeanPose(track_id=b.track_id, position_mm=_vec(b.position_mm) or [],
                       views_used=[cameras[v] for v in np.nonzero(b.used)[0]], bpe_px=_num(b.bpe_px))
              for b in rec.beans]

@@ -68,8 +68,7 @@ class Pipeline:
         self.source, self.clip = source, clip
         self.detector = build_detector(cfg, clip, self.rig)
         r = cfg.reconstruct
-        self.reconstruct = Reconstructor(self.rig, r.reject_threshold_px, r.min_views,
-                                         r.association_threshold_px, cfg.detector.kpt_conf_threshold)
+        self.reconstruct = Reconstructor.from_config(self.rig, cfg)
         self.tracker = Tracker(r.smoothing, r.one_euro_min_cutoff_hz, r.one_euro_beta, r.hold_ms)
         self.publisher = publisher
         self.stats = LoopStats(self.rig.names, cfg.pipeline.warmup_frames)

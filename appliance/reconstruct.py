@@ -6,13 +6,15 @@
 2. Graspers: the detector does not order the two jaw tips; choose per view
    the assignment with the least reprojection error (exhaustive over views).
 3. Triangulate every keypoint with confidence weights and view rejection; the
-   shaft direction by eq. 1-2; the jaw opening angle at the wrist.
+   shaft direction by eq. 1-2 (or through the tool's trocar port, where the
+   config gives the ports); the jaw opening angle at the wrist.
 
 Detections are duck-typed: ``.cls``, ``.score``, ``.box`` (4,), ``.keypoints``
 (K, 2) image px, ``.kpt_conf`` (K,). Classes: 0 grasper, 1 bean.
 """
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from dataclasses import dataclass
 
@@ -38,6 +40,7 @@ class ToolEstimate:
     uv: np.ndarray            # (V, 4, 2) the detections used, jaw order resolved
     track_id: int = -1
     held: bool = False
+    port_mm: np.ndarray = dataclasses.field(default_factory=lambda: np.full(3, np.nan))  # (3,) port used, or NaN
 
 
 @dataclass(frozen=True)
@@ -64,16 +67,50 @@ def _anchor(det) -> np.ndarray:
     return np.asarray(det.keypoints, float).mean(axis=0)
 
 
+def oriented(u: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Sign an eq. 1-2 axis u (3,) to point shaft -> wrist, from the tool's keypoints X (4, 3)."""
+    if np.isfinite(X[SHAFT]).all() and np.isfinite(X[WRIST]).all():
+        return orient_shaft(u, X[WRIST], X[SHAFT])
+    if np.isfinite(X[WRIST]).all() and np.isfinite(u).all():
+        return u if u[2] < 0 else -u  # the shaft comes from above: u points down into the box
+    return u
+
+
+def through_port(wrist: np.ndarray, u: np.ndarray, ports: np.ndarray,
+                 max_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """The shaft direction (3,) through the trocar port (of ports (M, 3)) nearest in angle to
+    the measured ``u``, and that port; (u, NaN) if none is within ``max_deg`` or u is unknown."""
+    none = (u, np.full(3, np.nan))
+    if not len(ports) or not np.isfinite(wrist).all() or not np.isfinite(u).all():
+        return none
+    d = wrist[None] - ports                       # port -> wrist, like u
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    k = int(np.argmax(d @ u))
+    if d[k] @ u < np.cos(np.radians(max_deg)):
+        return none
+    return d[k], ports[k].copy()
+
+
 class Reconstructor:
     def __init__(self, rig: Rig, reject_threshold_px: float = 8.0, min_views: int = 2,
-                 association_threshold_px: float = 15.0, kpt_conf_threshold: float = 0.3):
+                 association_threshold_px: float = 15.0, kpt_conf_threshold: float = 0.3,
+                 ports=(), port_max_deg: float = 30.0):
         self.rig = rig
+        self.ports = np.asarray(ports, float).reshape(-1, 3)
+        self.port_max_deg = port_max_deg
         self.P = rig.P
         self.reject_px = reject_threshold_px
         self.min_views = min_views
         self.assoc_px = association_threshold_px
         self.kpt_conf = kpt_conf_threshold
         self.exhaustive_jaw_views = 5      # other views tried in every combination (2^5)
+
+    @classmethod
+    def from_config(cls, rig: Rig, cfg) -> Reconstructor:
+        """From an ApplianceConfig (its reconstruct section and the detector's keypoint threshold)."""
+        r = cfg.reconstruct
+        return cls(rig, r.reject_threshold_px, r.min_views, r.association_threshold_px,
+                   cfg.detector.kpt_conf_threshold, r.ports, r.port_max_deg)
 
     # ---------------------------------------------------------------- association
     def associate(self, detections: list[list], cls: int,
@@ -247,17 +284,14 @@ class Reconstructor:
         if len(sv) >= 2:
             rw = np.stack([self.rig[v].ray(uv[v, WRIST][None])[0] for v in sv])
             ra = np.stack([self.rig[v].ray(uv[v, SHAFT][None])[0] for v in sv])
-            u = shaft_direction(rw, ra, np.array([min(w[v, WRIST], w[v, SHAFT]) for v in sv]))
-            if np.isfinite(X[SHAFT]).all() and np.isfinite(X[WRIST]).all():
-                u = orient_shaft(u, X[WRIST], X[SHAFT])
-            elif np.isfinite(X[WRIST]).all():
-                u = u if u[2] < 0 else -u  # shaft comes from above: u points down into the box
+            u = oriented(shaft_direction(rw, ra, np.array([min(w[v, WRIST], w[v, SHAFT]) for v in sv])), X)
+        u, port = through_port(X[WRIST], u, self.ports, self.port_max_deg)
         ang = np.nan
         if np.isfinite(X[[JAW_A, JAW_B, WRIST]]).all():
             da, db = X[JAW_A] - X[WRIST], X[JAW_B] - X[WRIST]
             c = da @ db / (np.linalg.norm(da) * np.linalg.norm(db))
             ang = float(np.degrees(np.arccos(np.clip(c, -1, 1))))
-        return ToolEstimate(X, tri.used.T.copy(), bpe, u, ang, uv)
+        return ToolEstimate(X, tri.used.T.copy(), bpe, u, ang, uv, port_mm=port)
 
     def _beans(self, groups: list[dict[int, object]]) -> list[BeanEstimate]:
         """All bean groups triangulated in one call (they are independent points)."""

@@ -15,7 +15,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: ToolPose.port_mm
 
 
 class _Msg(BaseModel):
@@ -42,6 +42,7 @@ class ToolPose(_Msg):
     shaft_direction: list[float] | None      # unit vector shaft -> wrist (paper's u)
     jaw_angle_deg: float | None
     held: bool = False                       # true: last pose held through a dropout
+    port_mm: list[float] | None = None       # the trocar port the shaft direction came from, if fixed
 
 
 class BeanPose(_Msg):

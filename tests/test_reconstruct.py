@@ -127,3 +127,24 @@ def test_jaw_pairing_with_ten_views_matches_the_exhaustive_search():
         right += all(swapped) or not any(swapped)
     assert same == 30
     assert right >= 27                 # jaws a few mm apart under 1 px noise: nearly always right
+
+
+def test_shaft_direction_through_the_configured_port(sim5, frames):
+    """With the box's ports given, the shaft runs from the port the tool is in to its wrist:
+    several times closer to the truth than eq. 1-2 at 3 px noise; a port list that does not
+    hold the tool's port is refused (eq. 1-2 kept)."""
+    plain = Reconstructor(sim5.rig)
+    ported = Reconstructor(sim5.rig, ports=list(PORTS.values()))
+    wrong = Reconstructor(sim5.rig, ports=[(0.0, 150.0, 160.0)])
+    e_plain, e_port = [], []
+    for i, fs in enumerate(frames):
+        dets = OracleDetector(noise_px=3.0, seed=10 + i).detect_truth(fs.truth)
+        a, b, c = plain(dets).tools[0], ported(dets).tools[0], wrong(dets).tools[0]
+        assert np.array_equal(b.port_mm, np.array(PORTS["right"]))   # BeanDrop's port
+        assert np.isnan(a.port_mm).all() and np.isnan(c.port_mm).all()
+        assert np.array_equal(c.shaft_dir, a.shaft_dir)
+        assert b.shaft_dir @ -fs.truth.shaft_axis[0] > 0.99          # still shaft -> wrist
+        e_plain.append(_angle(a.shaft_dir, fs.truth.shaft_axis[0]))
+        e_port.append(_angle(b.shaft_dir, fs.truth.shaft_axis[0]))
+    assert np.median(e_port) < 1.0
+    assert np.median(e_port) < np.median(e_plain) / 2

@@ -66,6 +66,13 @@ class Reconstruct(Strict):
     one_euro_min_cutoff_hz: float = Field(3.0, gt=0)
     one_euro_beta: float = Field(0.05, ge=0)
     hold_ms: float = Field(300.0, ge=0)
+    # The box's trocar ports [x, y, z] in mm, rig frame. A grasper pivots in its port, so the
+    # shaft direction is wrist minus port: a ~170 mm baseline instead of eq. 1-2's 30 mm from the
+    # wrist to the shaft point. Each tool takes the port nearest in angle to its eq. 1-2 direction,
+    # if within port_max_deg (a wrong port list, a tool in an unlisted port); empty: eq. 1-2 alone.
+    # 30 deg: eq. 1-2 is 10 deg off for 1 frame in 10 here; two ports of a box are >= 50 deg apart.
+    ports: list[tuple[float, float, float]] = []
+    port_max_deg: float = Field(30.0, gt=0, le=90)
 
 
 class Viewpoint(Strict):
