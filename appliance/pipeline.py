@@ -5,7 +5,7 @@ mailbox, so acquisition never waits on rendering and a slow stage drops stale
 frame sets (counted) instead of falling behind:
 
     acquire thread:  source.read()                         -> frames mailbox
-    main thread:     detect -> reconstruct -> track -> publish pose -> scene mailbox
+    main thread:     decode -> detect -> reconstruct -> track -> publish pose -> scene mailbox
     render thread:   render viewpoints (degrading when late) -> JPEG -> publish views
 """
 from __future__ import annotations
@@ -93,7 +93,8 @@ class Pipeline:
                 if getattr(self.source, "finished", False):
                     self.stop.set()
                 continue
-            # acquire = capture -> frame set in hand (sync, transfer, decode), not the wait
+            # acquire = capture -> frame set in hand (sync, transfer; decode too for sources that
+            # deliver pixels), not the wait. MJPEG frames decode in step(), only if not dropped.
             self.stats.time("acquire", (time.monotonic_ns() - fs.capture_ns) / 1e6)
             with self.stats.lock:
                 self.stats.frames_in += 1
@@ -107,13 +108,16 @@ class Pipeline:
     def step(self, fs) -> Processed:
         started = time.monotonic_ns()
         t0 = time.perf_counter()
+        fs.images()                                                   # decode (MJPEG views)
+        td = time.perf_counter()
         dets = self.detector.detect_frameset(fs)                      # detect
         t1 = time.perf_counter()
         rec = self.reconstruct(dets, self.tracker.priors())           # reconstruct
         rec = self.tracker.update(rec, fs.capture_ns / 1e9)
         self.detector.observe(rec)                                    # where to look next
         t2 = time.perf_counter()
-        self.stats.time("detect", (t1 - t0) * 1e3)
+        self.stats.time("decode", (td - t0) * 1e3)
+        self.stats.time("detect", (t1 - td) * 1e3)
         self.stats.time("reconstruct", (t2 - t1) * 1e3)
         if self.publisher is not None:                                # publish (pose first)
             self.publisher.publish_pose(pose_message(self.cfg.box, fs, rec, self.rig.names))

@@ -11,7 +11,8 @@ import time
 
 import numpy as np
 
-STAGES = ("acquire", "detect", "reconstruct", "render", "publish")
+# decode: JPEG (MJPEG) frames that reach the loop still encoded; 0 for sources that deliver pixels
+STAGES = ("acquire", "decode", "detect", "reconstruct", "render", "publish")
 
 
 class Ring:

@@ -12,10 +12,9 @@ import threading
 import time
 from typing import Sequence
 
-import cv2
 import numpy as np
 
-from .source import CameraInfo, Frame, FrameSet, SourceError
+from .source import CameraInfo, EncodedFrame, Frame, FrameSet, SourceError
 
 
 class FakeTrocarArray:
@@ -87,9 +86,9 @@ class FakeTrocarArray:
                 if self.jitter_ns and not self.synced:
                     t += int(self._rng.normal(0, self.jitter_ns))
                 img = views[v]
-                if isinstance(img, (bytes, bytearray, memoryview)):
-                    img = cv2.imdecode(np.frombuffer(img, np.uint8), cv2.IMREAD_COLOR)
-                frames.append(Frame(cam, img, t, seq))
+                # JPEG views stay encoded until the loop uses them, as an MJPEG camera's buffer
+                frames.append(EncodedFrame(cam, bytes(img), t, seq) if isinstance(img, (bytes, bytearray, memoryview))
+                              else Frame(cam, img, t, seq))
                 stamps.append(t)
             if not stamps:
                 return FrameSet(seq, due, self.cameras, tuple(frames), tuple(0 for _ in frames))

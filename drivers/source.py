@@ -31,6 +31,32 @@ class Frame:
     sequence: int
 
 
+class EncodedFrame(Frame):
+    """A frame still in its camera's JPEG (MJPEG) encoding, decoded on first use of ``image``,
+    in whichever thread uses it: a frame set dropped as stale is never decoded. ``image`` is
+    None if the bytes do not decode (the detector then refuses that view, not the set)."""
+
+    def __init__(self, camera: str, jpeg: bytes, capture_ns: int, sequence: int):
+        for k, v in (("camera", camera), ("capture_ns", capture_ns), ("sequence", sequence),
+                     ("jpeg", jpeg), ("_decoded", None)):
+            object.__setattr__(self, k, v)
+
+    @property
+    def image(self) -> np.ndarray | None:
+        if self._decoded is None:
+            import cv2
+
+            object.__setattr__(self, "_decoded", cv2.imdecode(np.frombuffer(self.jpeg, np.uint8), cv2.IMREAD_COLOR))
+        return self._decoded
+
+    @property
+    def decoded(self) -> bool:
+        return self._decoded is not None
+
+    def __repr__(self) -> str:
+        return f"EncodedFrame({self.camera!r}, {len(self.jpeg)} B JPEG, {self.capture_ns}, {self.sequence})"
+
+
 @dataclass(frozen=True)
 class FrameSet:
     """Frames taken together, one slot per camera of the source (``None`` = missing view).

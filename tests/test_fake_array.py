@@ -72,3 +72,20 @@ def test_read_before_open_and_empty_clip():
         FakeTrocarArray(CAMS, [])
     with pytest.raises(SourceError, match=r"read\(\) before open\(\)"):
         FakeTrocarArray(CAMS, _clip()).read()
+
+
+def test_frames_stay_encoded_until_used_and_bad_bytes_refuse_one_view():
+    clip = _clip(2)
+    clip[1][2] = b"\xff\xd8 not a jpeg"
+    src = FakeTrocarArray(CAMS, clip, fps=200)
+    src.open()
+    a, b = src.read(), src.read()
+    src.close()
+    assert not any(f.decoded for f in a.frames)          # a stale set costs no decode
+    ims = a.images()
+    assert all(f.decoded for f in a.frames)
+    assert [int(im[0, 0, 0]) for im in ims] == [0, 1, 2]
+    assert a.images()[0] is ims[0]                        # decoded once
+    ims = b.images()
+    assert ims[2] is None and int(ims[1][0, 0, 0]) == 11
+    assert "JPEG" in repr(b.frames[0]) and b.frames[0].camera == "c0"
