@@ -136,6 +136,11 @@ class Rig:
         if not self.cameras:
             raise CalibrationError("rig: no cameras")
         self.P = np.stack([c.P for c in self.cameras])  # (V, 3, 4)
+        # stacked for project(): one pass over all views instead of a Python loop per camera
+        self._R = np.stack([c.R for c in self.cameras])       # (V, 3, 3)
+        self._t = np.stack([c.t for c in self.cameras])       # (V, 3)
+        self._K = np.stack([c.K for c in self.cameras])       # (V, 3, 3)
+        self._dist = np.stack([c.dist for c in self.cameras])  # (V, 5)
 
     def __len__(self) -> int:
         return len(self.cameras)
@@ -182,7 +187,20 @@ class Rig:
         X = np.asarray(X, dtype=float)
         if X.ndim != 2 or X.shape[1] != 3:
             raise GeometryError(f"3D points: expected shape (N, 3), got {X.shape}")
-        return np.stack([c.project(X) for c in self.cameras])
+        Xc = np.einsum("vij,nj->vni", self._R, X) + self._t[:, None]
+        z = Xc[..., 2]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            x, y = Xc[..., 0] / z, Xc[..., 1] / z
+        k1, k2, p1, p2, k3 = (d[:, None] for d in self._dist.T)
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        K = self._K
+        uv = np.stack([K[:, 0, 0, None] * xd + K[:, 0, 1, None] * yd + K[:, 0, 2, None],
+                       K[:, 1, 1, None] * yd + K[:, 1, 2, None]], axis=-1)
+        uv[z <= 0] = np.nan
+        return uv
 
     def undistort(self, uv: np.ndarray) -> np.ndarray:
         """(V, N, 2) distorted -> ideal pixels (V, N, 2)."""
