@@ -3,9 +3,9 @@ the detect stage's time, side by side in one run.
 
     .venv/bin/python bench/detect_modes.py [--model models/easyvis-pose.onnx] [--frames 90]
 
-Modes: full passes (with and without the refine pass, two window sizes), tracker-
-guided (a full pass every N frame sets, windows between; appliance/guided.py) and a
-smaller full-pass input. Per mode: full and window passes run, tracked tools per
+Modes: full passes (with and without the refine pass), tracker-guided (a full pass
+every N frame sets, windows between; appliance/guided.py) with two window sizes, and
+another full-pass input. The reconstruction is the shipped config's (its trocar ports too). Per mode: full and window passes run, tracked tools per
 frame set (the clip has one), median 3D error of the jaw tips and wrist (mm) and of
 the shaft direction (degrees), detect time median and p90 (ms). 5 views, 640x480.
 """
@@ -34,13 +34,13 @@ from appliance.track import Tracker  # noqa: E402
 # (name, full_every, window, refine, input)
 MODES = [
     ("full", 1, None, False, None),
-    ("full+refine 256x320", 1, None, True, None),
     ("full+refine 160x224", 1, (160, 224), True, None),
-    ("guided 4, 160x224", 4, (160, 224), True, None),
-    ("guided 4, 160x224, no refine", 4, (160, 224), False, None),
-    ("guided 4, 192x256", 4, (192, 256), True, None),
-    ("guided 6, 160x224", 6, (160, 224), True, None),
-    ("guided 4, 160x224, input 192x256", 4, (160, 224), True, (192, 256)),
+    ("guided 4 160x224", 4, (160, 224), False, None),
+    ("guided 4 160x224 refine", 4, (160, 224), True, None),
+    ("guided 4 128x192", 4, (128, 192), False, None),
+    ("guided 6 160x224", 6, (160, 224), False, None),
+    ("guided 8 160x224", 8, (160, 224), False, None),
+    ("guided 4 160x224 input 224x288", 4, (160, 224), False, (224, 288)),
 ]
 
 
@@ -64,7 +64,7 @@ def run(model: Path, frames: int) -> list[dict]:
     for name, every, window, refine, inp in MODES:
         det = Detector(model, window_hw=window, refine=refine, **({"input_hw": inp} if inp else {}))
         stage = GuidedStage(det, rig, every) if every > 1 else ModelStage(det)
-        rec, tracker = Reconstructor(rig), Tracker()
+        rec, tracker = Reconstructor.from_config(rig, cfg), Tracker()  # the shipped config's ports too
         err, ms, tools = {"jaw_mm": [], "wrist_mm": [], "shaft_deg": []}, [], []
         for i in range(frames):
             fs = SimpleNamespace(images=lambda i=i: images[i])
@@ -95,7 +95,14 @@ def main() -> int:
     p.add_argument("--model", default=str(REPO / "models" / "easyvis-pose.onnx"))
     p.add_argument("--frames", type=int, default=90)
     p.add_argument("--out", default="")
+    p.add_argument("--modes", default="", help="comma-separated mode names (default: all)")
     a = p.parse_args()
+    if a.modes:
+        want = [m.strip() for m in a.modes.split(",")]
+        unknown = [m for m in want if m not in [x[0] for x in MODES]]
+        if unknown:
+            p.error(f"unknown mode(s) {unknown}; the modes are {[x[0] for x in MODES]}")
+        MODES[:] = [m for m in MODES if m[0] in want]
     rows = run(Path(a.model), a.frames)
     if a.out:
         Path(a.out).write_text(json.dumps(rows, indent=1) + "\n")
