@@ -11,6 +11,11 @@ Beans move only when carried: between full passes each view keeps the beans of
 the last full pass, except inside the windows, where the window's beans replace
 them. A full pass comes early when tracking weakens: no grasper tracked after
 one was, or a grasper found in fewer than two views' windows.
+
+``staggered``: instead of every view's full pass in one frame set, view v has its
+full pass in frame sets k with (k + v) % full_every == 0 and windows otherwise, so
+every frame set costs about the same (a full pass of all views is the latency p99
+otherwise). Early full passes still cover every view.
 """
 from __future__ import annotations
 
@@ -25,7 +30,9 @@ class GuidedStage:
     """``detect_frameset(fs)`` -> V lists of Detection; ``observe(rec)`` after tracking."""
 
     def __init__(self, detector: Detector, rig: Rig, full_every: int, min_views: int = 2,
-                 gate: float = 0.3):
+                 gate: float = 0.3, staggered: bool = False):
+        self.staggered = bool(staggered)
+        self._k = 0                    # frame sets seen: the stagger's phase
         self.detector = detector
         self.provider = detector.provider
         self.rig = rig
@@ -43,10 +50,11 @@ class GuidedStage:
     # -- the schedule ----------------------------------------------------------------------------
     def _due_full(self) -> bool:
         return (self._force_full or self._since_full is None or not self._heads
-                or self._since_full + 1 >= self.full_every)
+                or (not self.staggered and self._since_full + 1 >= self.full_every))
 
     def detect_frameset(self, fs) -> list[list[Detection]]:
         images = fs.images()
+        self._k += 1
         if self._due_full():
             dets = self.detector.detect(images)
             self._beans = [[d for d in v if d.cls != GRASPER] for v in dets]
@@ -55,15 +63,30 @@ class GuidedStage:
             return dets
         self._since_full += 1
         self.window_passes += 1
-        return self._windows(images)
+        full = ([v for v in range(len(images)) if (self._k + v) % self.full_every == 0]
+                if self.staggered else [])
+        return self._windows(images, full)
 
-    def _windows(self, images) -> list[list[Detection]]:
+    def _windows(self, images, full: list[int] = ()) -> list[list[Detection]]:
+        """Windows around the tracked tools, except in the views of ``full``: the whole frame."""
         jobs = [(t, v, float(c[0]), float(c[1])) for t, head in enumerate(self._heads)
-                for v, c in enumerate(head) if np.isfinite(c).all() and images[v] is not None]
+                for v, c in enumerate(head) if np.isfinite(c).all() and images[v] is not None and v not in full]
         found = self.detector.detect_windows(images, [(v, x, y) for _, v, x, y in jobs])
         wh, ww = self.detector.window_hw
         out: list[list[Detection]] = [[] if im is None else list(self._beans[v]) for v, im in enumerate(images)]
         seen = [0] * len(self._heads)
+        if full:
+            whole = self.detector.detect([im if v in full else None for v, im in enumerate(images)])
+            for v in full:
+                if images[v] is None:
+                    continue
+                out[v] = whole[v]
+                self._beans[v] = [d for d in whole[v] if d.cls != GRASPER]
+                for t, head in enumerate(self._heads):  # the whole frame found this tool here
+                    if np.isfinite(head[v]).all() and any(
+                            np.hypot(*(_head_centre(d) - head[v])) <= self.gate * min(ww, wh)
+                            for d in whole[v] if d.cls == GRASPER):
+                        seen[t] += 1
         for (t, v, cx, cy), (x0, y0, dets) in zip(jobs, found):
             fh, fw = images[v].shape[:2]
             # the grasper whose head is nearest where this tool's was (two tools' windows may

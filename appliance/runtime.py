@@ -186,7 +186,8 @@ def build_detector(cfg: ApplianceConfig, clip: Clip | None = None, rig: Rig | No
     if cfg.detector.full_every > 1:
         from .guided import GuidedStage
 
-        return GuidedStage(det, rig or build_rig(cfg), cfg.detector.full_every, cfg.reconstruct.min_views)
+        return GuidedStage(det, rig or build_rig(cfg), cfg.detector.full_every, cfg.reconstruct.min_views,
+                           staggered=cfg.detector.staggered)
     return ModelStage(det)
 
 

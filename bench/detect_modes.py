@@ -31,7 +31,7 @@ from appliance.reconstruct import Reconstructor  # noqa: E402
 from appliance.runtime import ModelStage, build_rig, render_clip  # noqa: E402
 from appliance.track import Tracker  # noqa: E402
 
-# (name, full_every, window, refine, input)
+# (name, full_every (negative: staggered), window, refine, input)
 MODES = [
     ("full", 1, None, False, None),
     ("full+refine 160x224", 1, (160, 224), True, None),
@@ -41,6 +41,8 @@ MODES = [
     ("guided 6 160x224", 6, (160, 224), False, None),
     ("guided 8 160x224", 8, (160, 224), False, None),
     ("guided 4 160x224 input 224x288", 4, (160, 224), False, (224, 288)),
+    ("staggered 4 160x224", -4, (160, 224), False, None),
+    ("staggered 3 160x224", -3, (160, 224), False, None),
 ]
 
 
@@ -63,7 +65,8 @@ def run(model: Path, frames: int) -> list[dict]:
     out = []
     for name, every, window, refine, inp in MODES:
         det = Detector(model, window_hw=window, refine=refine, **({"input_hw": inp} if inp else {}))
-        stage = GuidedStage(det, rig, every) if every > 1 else ModelStage(det)
+        # a negative full_every: staggered full passes (guided.py)
+        stage = GuidedStage(det, rig, abs(every), staggered=every < 0) if abs(every) > 1 else ModelStage(det)
         rec, tracker = Reconstructor.from_config(rig, cfg), Tracker()  # the shipped config's ports too
         err, ms, tools = {"jaw_mm": [], "wrist_mm": [], "shaft_deg": []}, [], []
         for i in range(frames):

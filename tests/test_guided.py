@@ -95,6 +95,26 @@ def test_losing_a_tool_or_its_views_forces_a_full_pass(fixed, rig):
     assert st.full_passes >= 3
 
 
+def test_staggered_full_passes_rotate_over_the_views(fixed, rig):
+    """full_every 3, staggered: frame set k runs the whole frame in the views v with
+    (k + v) % 3 == 0 (the fixed model finds its 2 graspers there) and windows elsewhere (one)."""
+    det = Detector(fixed, window_hw=(256, 320))
+    st = GuidedStage(det, rig, full_every=3, staggered=True)
+    fs = _frames()
+    tool = np.array([[5, 0, 10], [-5, 0, 10], [0, 10, 15], [0, 40, 30]], float)
+    st.detect_frameset(fs)                 # k = 1: nothing tracked yet, all views whole
+    assert (st.full_passes, st.window_passes) == (1, 0)
+    for k in range(2, 8):
+        st.observe(_rec([tool]))
+        out = st.detect_frameset(fs)
+        whole = [v for v in range(5) if (k + v) % 3 == 0]
+        assert [sum(d.cls == 0 for d in dets) for dets in out] == [2 if v in whole else 1 for v in range(5)]
+    assert (st.full_passes, st.window_passes) == (1, 6)
+    st.observe(_rec([]))                    # the tool is lost: every view whole again
+    st.detect_frameset(fs)
+    assert st.full_passes == 2
+
+
 def test_missing_view_gets_nothing(fixed, rig):
     det = Detector(fixed, window_hw=(256, 320))
     st = GuidedStage(det, rig, full_every=5)

@@ -31,6 +31,9 @@ class Detector(Strict):
     # a full-frame detection every N frame sets; between them only windows around where the
     # tracked graspers project (guided.py). 1: every frame set is a full one.
     full_every: int = Field(1, ge=1, le=30)
+    # with full_every > 1: each view's full pass in its own frame set (view v when (k + v) %
+    # full_every == 0), windows in the others, so every frame set costs about the same
+    staggered: bool = False
     # OKS per-keypoint constants k_i (paper eq. 7), per class: jaw, jaw, wrist, shaft for a
     # grasper; a bean's four slots all hold its centre, and a bean is ~15 px, so its k is wider
     # (k 0.1 of a 15 px bean: OKS 0.5 at ~1.8 px)
