@@ -142,6 +142,42 @@ def _daemon_detection(cfg, clip, rig):
     return detect
 
 
+def _published(cfg, rig, clip, dets: dict, views) -> dict:
+    """What the daemon publishes from these views' detections: the configured reconstruction
+    (its trocar ports too) and tracker (smoothing, holds) over the clip in order, scored
+    against the truth. Held poses are left out (they are flagged as such on the wire)."""
+    from .track import Tracker
+
+    views = list(views)
+    sub = rig.subset([rig.names[v] for v in views])
+    rec = Reconstructor.from_config(sub, cfg)
+    r = cfg.reconstruct
+    tracker = Tracker(r.smoothing, r.one_euro_min_cutoff_hz, r.one_euro_beta, r.hold_ms)
+    err = {"wrist": [], "jaw": [], "shaft_deg": [], "jaw_angle_deg": []}
+    for i in sorted(dets):
+        out = tracker.update(rec([dets[i][v] for v in views], tracker.priors()), i / clip.fps)
+        truth = clip.truths[i]
+        for t in out.tools:
+            k = t.keypoints_mm
+            if t.held or not np.isfinite(k[2]).all() or not len(truth.keypoints_3d):
+                continue
+            j = int(np.argmin(np.linalg.norm(truth.keypoints_3d[:, 2] - k[2], axis=1)))
+            g = truth.keypoints_3d[j]
+            err["wrist"].append(np.linalg.norm(k[2] - g[2]))
+            jaw = min(np.linalg.norm(k[[0, 1]] - g[[0, 1]], axis=1).max(),
+                      np.linalg.norm(k[[1, 0]] - g[[0, 1]], axis=1).max())
+            err["jaw"].append(jaw)
+            if np.isfinite(t.shaft_dir).all():
+                err["shaft_deg"].append(np.degrees(np.arccos(min(1.0, abs(t.shaft_dir @ truth.shaft_axis[j])))))
+            if np.isfinite(t.jaw_angle_deg):
+                err["jaw_angle_deg"].append(abs(t.jaw_angle_deg - truth.opening_deg[j]))
+    out = {"views": len(views), "tool_poses": len(err["wrist"])}
+    for k_, v in err.items():
+        v = np.asarray(v, float)
+        out[f"{k_}_median"] = float(np.median(v)) if v.size else None
+    return out
+
+
 def evaluate(config: str | None, frames: int, detector: str, noise_px: float, perturb_deg: float,
              perturb_mm: float, threshold_px: float, seed: int = 0, progress=print) -> dict:
     from .runtime import build_rig, render_clip
@@ -161,7 +197,13 @@ def evaluate(config: str | None, frames: int, detector: str, noise_px: float, pe
     rig = perturb(true_rig, perturb_deg, perturb_mm, seed) if (perturb_deg or perturb_mm) else true_rig
     if detector != "oracle":
         detect = _daemon_detection(cfg, clip, rig)
-    tools, beans = _collect(rig, clip, detect, cfg.detector.kpt_conf_threshold)
+    seen: dict[int, list] = {}
+
+    def detect_once(i):  # the published-pose rows below reuse these detections
+        seen[i] = detect(i)
+        return seen[i]
+
+    tools, beans = _collect(rig, clip, detect_once, cfg.detector.kpt_conf_threshold)
     ports = (cfg.reconstruct.ports, cfg.reconstruct.port_max_deg)
     t1 = time.perf_counter()
     V = len(rig)
@@ -172,10 +214,12 @@ def evaluate(config: str | None, frames: int, detector: str, noise_px: float, pe
                           if any(r[key] is not None for r in rows) else None) for key in rows[0]}
         table[k]["combinations"] = len(rows)
     one_array = _score(rig, tuple(range(5)), tools, beans, threshold_px, *ports)
+    published = {"one_array_5_views": _published(cfg, rig, clip, seen, range(5)),
+                 "all_views": _published(cfg, rig, clip, seen, range(V))}
     return {"detector": detector if detector != "oracle" else f"oracle (noise {noise_px} px)",
             "perturbation": {"rot_deg": perturb_deg, "trans_mm": perturb_mm},
             "frames": frames, "tool_instances": len(tools), "bean_instances": len(beans),
-            "per_views": table, "one_array_5_views": one_array,
+            "per_views": table, "one_array_5_views": one_array, "published": published,
             "seconds": {"detect_and_associate": t1 - t0, "score": time.perf_counter() - t1}}
 
 
@@ -193,6 +237,12 @@ def format_table(res: dict) -> str:
                      f"{f(r['jaw_median'])} {f(r['bean_median'])} |         {f(r['shaft_deg_median'])} "
                      f"{f(r['shaft_port_deg_median'])} | "
                      f"{f(r['jaw_angle_deg_median'])}")
+    lines.append("Published poses (the daemon's reconstruction and tracker over the clip in order; "
+                 "held poses left out), medians:")
+    for name, r in res.get("published", {}).items():
+        lines.append(f"  {name:<18} {r['tool_poses']:4d} poses: wrist {f(r['wrist_median'])} mm, jaw "
+                     f"{f(r['jaw_median'])} mm, shaft {f(r['shaft_deg_median'])} deg, jaw angle "
+                     f"{f(r['jaw_angle_deg_median'])} deg")
     return "\n".join(lines)
 
 
