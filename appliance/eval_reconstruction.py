@@ -179,11 +179,13 @@ def _published(cfg, rig, clip, dets: dict, views) -> dict:
 
 
 def evaluate(config: str | None, frames: int, detector: str, noise_px: float, perturb_deg: float,
-             perturb_mm: float, threshold_px: float, seed: int = 0, progress=print) -> dict:
+             perturb_mm: float, threshold_px: float | None = None, seed: int = 0, progress=print) -> dict:
     from .runtime import build_rig, render_clip
     from .sim.rigs import perturb
 
     cfg = load_config(config)
+    if threshold_px is None:
+        threshold_px = cfg.reconstruct.reject_threshold_px
     cfg = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"arrays": ["left", "right"]}),
                                  "calibration": cfg.calibration.model_copy(update={"file": ""})})
     t0 = time.perf_counter()
@@ -217,7 +219,7 @@ def evaluate(config: str | None, frames: int, detector: str, noise_px: float, pe
     published = {"one_array_5_views": _published(cfg, rig, clip, seen, range(5)),
                  "all_views": _published(cfg, rig, clip, seen, range(V))}
     return {"detector": detector if detector != "oracle" else f"oracle (noise {noise_px} px)",
-            "perturbation": {"rot_deg": perturb_deg, "trans_mm": perturb_mm},
+            "perturbation": {"rot_deg": perturb_deg, "trans_mm": perturb_mm}, "threshold_px": threshold_px,
             "frames": frames, "tool_instances": len(tools), "bean_instances": len(beans),
             "per_views": table, "one_array_5_views": one_array, "published": published,
             "seconds": {"detect_and_associate": t1 - t0, "score": time.perf_counter() - t1}}
@@ -227,7 +229,8 @@ def format_table(res: dict) -> str:
     f = lambda v, pct=False: "   -  " if v is None else (f"{100 * v:6.3f}%" if pct else f"{v:7.3f}")  # noqa: E731
     lines = [f"Reconstruction on the simulator: {res['detector']}, calibration perturbed by "
              f"{res['perturbation']['rot_deg']} deg / {res['perturbation']['trans_mm']} mm, "
-             f"{res['tool_instances']} grasper and {res['bean_instances']} bean instances",
+             f"{res['tool_instances']} grasper and {res['bean_instances']} bean instances, views rejected "
+             f"beyond {res.get('threshold_px', '?')} px",
              "views  BPE_PD bean grasper   avg   BPE_PPw  BPE_PPh | 3D median mm: wrist   jaw  bean | "
              "shaft deg: eq. 1-2  port | jaw angle deg"]
     rows = list(res["per_views"].items())[::-1] + [("5 (one array)", res["one_array_5_views"])]
@@ -267,7 +270,8 @@ def register(sub) -> None:
     p.add_argument("--noise-px", type=float, default=1.0, help="oracle keypoint noise")
     p.add_argument("--perturb-deg", type=float, default=0.0)
     p.add_argument("--perturb-mm", type=float, default=0.0)
-    p.add_argument("--threshold-px", type=float, default=8.0, help="view rejection threshold")
+    p.add_argument("--threshold-px", type=float, default=None,
+                   help="view rejection threshold (default: the config's reconstruct.reject_threshold_px)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="")
     p.set_defaults(func=cmd_eval_reconstruction)
