@@ -1,13 +1,13 @@
 """Detector modes on the fake array's clip: 3D accuracy against the simulator's truth and
 the detect stage's time, side by side in one run.
 
-    .venv/bin/python bench/detect_modes.py [--model models/easyvis-pose.onnx] [--frames 90]
+    .venv/bin/python bench/detect_modes.py [--model models/easyvis-pose.onnx] [--frames 90] [-c config/box-10cam.toml]
 
 Modes: full passes (with and without the refine pass), tracker-guided (a full pass
 every N frame sets, windows between; appliance/guided.py) with two window sizes, and
 another full-pass input. The reconstruction is the shipped config's (its trocar ports too). Per mode: full and window passes run, tracked tools per
 frame set (the clip has one), median 3D error of the jaw tips and wrist (mm) and of
-the shaft direction (degrees), detect time median and p90 (ms). 5 views, 640x480.
+the shaft direction (degrees), detect time median and p90 (ms). The config's views, 640x480.
 """
 from __future__ import annotations
 
@@ -56,8 +56,8 @@ def _errors(tool, truth) -> tuple[float, float, float]:
     return jaw, np.linalg.norm(k[2] - g[2]), shaft
 
 
-def run(model: Path, frames: int) -> list[dict]:
-    cfg = load_config(None)
+def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
+    cfg = load_config(config)
     clip = render_clip(cfg)
     rig = build_rig(cfg)
     images = [[cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in s] for s in clip.jpegs]
@@ -99,6 +99,7 @@ def main() -> int:
     p.add_argument("--frames", type=int, default=90)
     p.add_argument("--out", default="")
     p.add_argument("--modes", default="", help="comma-separated mode names (default: all)")
+    p.add_argument("--config", "-c", default=None, help="appliance config (default config/box-5cam.toml)")
     a = p.parse_args()
     if a.modes:
         want = [m.strip() for m in a.modes.split(",")]
@@ -106,7 +107,7 @@ def main() -> int:
         if unknown:
             p.error(f"unknown mode(s) {unknown}; the modes are {[x[0] for x in MODES]}")
         MODES[:] = [m for m in MODES if m[0] in want]
-    rows = run(Path(a.model), a.frames)
+    rows = run(Path(a.model), a.frames, a.config)
     if a.out:
         Path(a.out).write_text(json.dumps(rows, indent=1) + "\n")
     return 0
