@@ -4,10 +4,12 @@ the detect stage's time, side by side in one run.
     .venv/bin/python bench/detect_modes.py [--model models/easyvis-pose.onnx] [--frames 90] [-c config/box-10cam.toml]
 
 Modes: full passes (with and without the refine pass), tracker-guided (a full pass
-every N frame sets, windows between; appliance/guided.py) with two window sizes, and
-another full-pass input. The reconstruction is the shipped config's (its trocar ports too). Per mode: full and window passes run, tracked tools per
-frame set (the clip has one), median 3D error of the jaw tips and wrist (mm) and of
-the shaft direction (degrees), detect time median and p90 (ms). The config's views, 640x480.
+every N frame sets, windows between; appliance/guided.py) with two window sizes,
+staggered full passes, and another full-pass input. The reconstruction is the
+config's (its trocar ports too). Per mode: full and window passes run, tracked tools
+per frame set (the clip has one), median 3D error of the jaw tips and wrist (mm) and
+of the shaft direction (degrees), detect time median and p90 (ms). The config's
+views, 640x480.
 """
 from __future__ import annotations
 
