@@ -317,3 +317,20 @@ def test_shipped_model_on_the_exact_rig_is_not_called_a_drifted_rig(tmp_path, ca
     bpe = checks["calibration.bpe"]
     assert bpe["status"] == "pass", bpe["detail"]
     assert bpe["data"]["probe"] == "bean centres" and bpe["data"]["bpe_px"] < 3.0
+
+
+def test_ports_that_no_tool_goes_through_warn(tmp_path, capsys):
+    from appliance.sim.motion import PORTS
+
+    none = by_name(diagnose(load_config(write_config(tmp_path)), frames=10))["calibration.ports"]
+    assert (none.status, none.detail) == (SKIP, "no [reconstruct] ports listed: the shaft direction "
+                                                "comes from eq. 1-2 alone")
+    right = ", ".join(map(str, PORTS["right"]))
+    good = by_name(diagnose(load_config(write_config(tmp_path, f"[reconstruct]\nports = [[{right}]]")),
+                            frames=10))["calibration.ports"]
+    assert good.status == PASS and good.data["through_port"] == [good.data["tool_poses"]]
+    assert good.data["tool_poses"] >= 5
+    bad = by_name(diagnose(load_config(write_config(tmp_path, "[reconstruct]\nports = [[0.0, 160.0, 160.0]]")),
+                           frames=10))["calibration.ports"]
+    assert bad.status == WARN and bad.detail.startswith(f"0 of {bad.data['tool_poses']} tool poses through a listed port")
+    assert "[reconstruct] ports" in bad.fix

@@ -141,3 +141,37 @@ def _bpe(cfg: ApplianceConfig, rig, stage, note: str, cap: Capture | None) -> Ch
         return Check("calibration.bpe", WARN, detail,
                      "recalibrate soon with `appliance calibrate` (the rig is drifting)", data)
     return Check("calibration.bpe", PASS, detail, data=data)
+
+
+def _ports(cfg: ApplianceConfig, rig, stage, cap: Capture | None) -> Check:
+    """Do the tools seen now go through the configured trocar ports? A port list that is wrong
+    (a box rebuilt, a typo, another rig frame) leaves every tool on eq. 1-2 alone, silently."""
+    from ..reconstruct import Reconstructor
+
+    r = cfg.reconstruct
+    if not r.ports:
+        return Check("calibration.ports", SKIP, "no [reconstruct] ports listed: the shaft direction comes "
+                     "from eq. 1-2 alone")
+    if rig is None or stage is None or cap is None or not cap.samples:
+        return Check("calibration.ports", SKIP, "no usable calibration, detector or frames")
+    rec = Reconstructor.from_config(rig, cfg)
+    used = [0] * len(r.ports)
+    poses = 0
+    for fs in cap.samples:
+        for t in rec(stage.detect_frameset(fs)).tools:
+            if not np.isfinite(t.shaft_dir).all():
+                continue
+            poses += 1
+            if np.isfinite(t.port_mm).all():
+                used[int(np.argmin(np.linalg.norm(np.asarray(r.ports) - t.port_mm, axis=1)))] += 1
+    data = {"ports": [list(p) for p in r.ports], "tool_poses": poses, "through_port": used}
+    if not poses:
+        return Check("calibration.ports", SKIP, f"no grasper with a shaft direction in {len(cap.samples)} "
+                     "frame sets", data=data)
+    detail = (f"{sum(used)} of {poses} tool poses through a listed port (within {r.port_max_deg:g} deg): "
+              + ", ".join(f"port {i + 1} {n}" for i, n in enumerate(used)))
+    if not sum(used):
+        return Check("calibration.ports", WARN, detail,
+                     "measure the ports (mm, in the rig's frame) and list them under [reconstruct] ports, "
+                     "or empty the list", data)
+    return Check("calibration.ports", PASS, detail, data=data)
