@@ -62,7 +62,7 @@ class Detector(Strict):
 
 
 class Reconstruct(Strict):
-    reject_threshold_px: float = Field(12.0, gt=0)  # see config/box-5cam.toml
+    reject_threshold_px: float = Field(10.0, gt=0)  # see config/box-5cam.toml
     min_views: int = Field(2, ge=2)
     association_threshold_px: float = Field(15.0, gt=0)
     smoothing: bool = True
