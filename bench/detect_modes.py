@@ -45,6 +45,8 @@ MODES = [
     ("guided 4 160x224 input 224x288", 4, (160, 224), False, (224, 288)),
     ("staggered 4 160x224", -4, (160, 224), False, None),
     ("staggered 3 160x224", -3, (160, 224), False, None),
+    ("staggered 4 160x224 input 224x288", -4, (160, 224), False, (224, 288)),
+    ("staggered 3 160x224 input 224x288", -3, (160, 224), False, (224, 288)),
 ]
 
 

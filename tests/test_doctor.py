@@ -316,7 +316,7 @@ def test_shipped_model_on_the_exact_rig_is_not_called_a_drifted_rig(tmp_path, ca
     _, checks = run_json(write_config(tmp_path, detector=f'type = "onnx"\nmodel = "{shipped}"'), capsys)
     bpe = checks["calibration.bpe"]
     assert bpe["status"] == "pass", bpe["detail"]
-    assert bpe["data"]["probe"] == "bean centres" and bpe["data"]["bpe_px"] < 3.0
+    assert bpe["data"]["probe"] == "bean centres, median" and bpe["data"]["bpe_px"] < 3.0
 
 
 def test_ports_that_no_tool_goes_through_warn(tmp_path, capsys):

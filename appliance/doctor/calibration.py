@@ -103,32 +103,36 @@ def _bpe(cfg: ApplianceConfig, rig, stage, note: str, cap: Capture | None) -> Ch
     if cap is None or not cap.samples:
         return Check("calibration.bpe", SKIP, "no frames")
     r = cfg.reconstruct
+    # every associated view kept, and a wide gate: a rig drifted by a few degrees no longer
+    # meets within the pipeline's (2 deg / 5 mm: 5.7 px there, 13.6 px here)
     strict = Reconstructor(rig, reject_threshold_px=1e6, min_views=r.min_views,
                            association_threshold_px=4 * r.association_threshold_px,
                            kpt_conf_threshold=cfg.detector.kpt_conf_threshold)
     live = Reconstructor(rig, r.reject_threshold_px, r.min_views, r.association_threshold_px,
                          cfg.detector.kpt_conf_threshold)
-    total = n = live_total = live_n = detections = bean_total = bean_n = 0
+    total = n = live_total = live_n = detections = 0
+    beans: list[tuple[float, int]] = []             # (BPE, views) per bean
     for fs in cap.samples:
         dets = stage.detect_frameset(fs)
         detections += sum(len(d or []) for d in dets)
         a, b = strict(dets), live(dets)
         if a.bpe_count:
             total, n = total + a.bpe_px * a.bpe_count, n + a.bpe_count
-        for bean in a.beans:
-            if np.isfinite(bean.bpe_px):
-                bean_total, bean_n = bean_total + bean.bpe_px * bean.used.sum(), bean_n + int(bean.used.sum())
+        beans += [(float(x.bpe_px), int(x.used.sum())) for x in a.beans if np.isfinite(x.bpe_px)]
         if b.bpe_count:
             live_total, live_n = live_total + b.bpe_px * b.bpe_count, live_n + b.bpe_count
+    bean_n = sum(k for _, k in beans)
     by = f" ({note})" if note else ""
     if not n:
         return Check("calibration.bpe", WARN, f"nothing reconstructed in {len(cap.samples)} frame sets "
                      f"({detections} detections){by}",
                      "put a grasper or beans where two cameras see them and run again")
-    probe = "all points"
+    probe, bpe = "all points", total / n
     if bean_n >= MIN_BEAN_OBSERVATIONS:
-        total, n, probe = bean_total, bean_n, "bean centres"
-    bpe = total / n
+        # the median over the beans' views: the wide gate groups a few neighbouring beans wrongly
+        # (a cup holds several), which a mean would read as drift
+        err = np.repeat([e for e, _ in beans], [k for _, k in beans])
+        n, probe, bpe = bean_n, "bean centres, median", float(np.median(err))
     data = {"bpe_px": round(bpe, 3), "observations": n, "probe": probe,
             "pipeline_bpe_px": round(live_total / live_n, 3) if live_n else None}
     detail = (f"{bpe:.1f} px reprojection error over {n} observations ({probe}) in {len(cap.samples)} frame "
