@@ -104,6 +104,7 @@ class Reconstructor:
         self.assoc_px = association_threshold_px
         self.kpt_conf = kpt_conf_threshold
         self.exhaustive_jaw_views = 5      # other views tried in every combination (2^5)
+        self.tool_merge_mm = 12.0          # two graspers' wrists are not this close (see _tools)
 
     @classmethod
     def from_config(cls, rig: Rig, cfg) -> Reconstructor:
@@ -293,6 +294,28 @@ class Reconstructor:
             ang = float(np.degrees(np.arccos(np.clip(c, -1, 1))))
         return ToolEstimate(X, tri.used.T.copy(), bpe, u, ang, uv, port_mm=port)
 
+    def _tools(self, groups: list[dict[int, object]]) -> list[ToolEstimate]:
+        """One estimate per group; then groups whose wrists land within ``tool_merge_mm`` are one
+        tool split by association (its wrist detections several px apart across 10 views; the
+        leftover views, or a second box the model put on it, made a phantom tool) and are solved
+        together, keeping the higher-scoring detection of a view both have."""
+        tools = [self._tool(g) for g in groups]
+        merged = True
+        while merged and len(groups) > 1:
+            merged = False
+            for i, j in itertools.combinations(range(len(groups)), 2):
+                wi, wj = tools[i].keypoints_mm[WRIST], tools[j].keypoints_mm[WRIST]
+                if np.isfinite(wi).all() and np.isfinite(wj).all() and np.linalg.norm(wi - wj) <= self.tool_merge_mm:
+                    both = {**groups[j], **groups[i]}
+                    for v in groups[i].keys() & groups[j].keys():
+                        both[v] = max(groups[i][v], groups[j][v], key=lambda d: d.score)
+                    groups[i] = both
+                    tools[i] = self._tool(groups[i])
+                    del groups[j], tools[j]
+                    merged = True
+                    break
+        return tools
+
     def _beans(self, groups: list[dict[int, object]]) -> list[BeanEstimate]:
         """All bean groups triangulated in one call (they are independent points)."""
         if not groups:
@@ -318,7 +341,7 @@ class Reconstructor:
         priors = priors or {}
         if len(detections) != len(self.rig):
             raise ValueError(f"{len(detections)} views of detections for a rig of {len(self.rig)}")
-        tools = tuple(t for t in (self._tool(g) for g in self.associate(detections, GRASPER, priors.get(GRASPER)))
+        tools = tuple(t for t in self._tools(self.associate(detections, GRASPER, priors.get(GRASPER)))
                       if np.isfinite(t.keypoints_mm[WRIST]).all() or np.isfinite(t.keypoints_mm[:2]).all())
         beans = tuple(b for b in self._beans(self.associate(detections, BEAN, priors.get(BEAN)))
                       if np.isfinite(b.position_mm).all())

@@ -148,3 +148,24 @@ def test_shaft_direction_through_the_configured_port(sim5, frames):
         e_port.append(_angle(b.shaft_dir, fs.truth.shaft_axis[0]))
     assert np.median(e_port) < 1.0
     assert np.median(e_port) < np.median(e_plain) / 2
+
+
+def test_a_second_box_on_one_tool_is_not_a_second_tool(sim5, frames):
+    """The model puts a second, weaker box on one grasper in two views: those leftovers pair
+    up into a group of their own whose wrist lands a few mm from the tool's, so they are one
+    tool (without the merge: two, a phantom on the display). The better detection of a view
+    is kept."""
+    import dataclasses
+
+    fs = frames[0]
+    dets = OracleDetector(seed=1).detect_truth(fs.truth)
+    for v in (3, 4):
+        d = dets[v][0]
+        dets[v] = dets[v] + [dataclasses.replace(d, score=0.5, keypoints=np.array(d.keypoints, float) + 2.5)]
+    rec = Reconstructor(sim5.rig)
+    assert len(rec.associate(dets, 0)) == 2
+    r = rec(dets)
+    assert len(r.tools) == 1 and r.tools[0].used[2].sum() == 5
+    assert np.linalg.norm(r.tools[0].keypoints_mm[2] - fs.truth.keypoints_3d[0, 2]) < 0.5
+    rec.tool_merge_mm = 0.0
+    assert len(rec(dets).tools) == 2
