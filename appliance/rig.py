@@ -74,19 +74,7 @@ class Camera:
     def project(self, X: np.ndarray) -> np.ndarray:
         """World points (N, 3) -> distorted pixels (N, 2); NaN behind the camera."""
         X = np.asarray(X, dtype=float).reshape(-1, 3)
-        Xc = X @ self.R.T + self.t
-        z = Xc[:, 2]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            x, y = Xc[:, 0] / z, Xc[:, 1] / z
-        k1, k2, p1, p2, k3 = self.dist
-        r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-        K = self.K
-        uv = np.stack([K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2]], axis=-1)
-        uv[z <= 0] = np.nan
-        return uv
+        return _to_pixels(X @ self.R.T + self.t, self.K, self.dist)
 
     def undistort(self, uv: np.ndarray) -> np.ndarray:
         """Distorted pixels (N, 2) -> ideal (undistorted) pixels (N, 2); NaN stays NaN."""
@@ -113,6 +101,23 @@ class Camera:
         return Camera(self.name, self.size, self.K, self.dist, R, t)
 
 
+def _to_pixels(Xc: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Camera-frame points (..., N, 3) -> distorted pixels (..., N, 2) through K (..., 3, 3) and
+    OpenCV's k1 k2 p1 p2 k3 (..., 5); NaN behind the camera. One camera, or a rig's V at once."""
+    z = Xc[..., 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x, y = Xc[..., 0] / z, Xc[..., 1] / z
+    k1, k2, p1, p2, k3 = (dist[..., i, None] for i in range(5))
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    uv = np.stack([K[..., 0, 0, None] * xd + K[..., 0, 1, None] * yd + K[..., 0, 2, None],
+                   K[..., 1, 1, None] * yd + K[..., 1, 2, None]], axis=-1)
+    uv[z <= 0] = np.nan
+    return uv
+
+
 def _array(value, shape: tuple[int, ...], where: str) -> np.ndarray:
     try:
         arr = np.array(value, dtype=float)
@@ -136,7 +141,7 @@ class Rig:
         if not self.cameras:
             raise CalibrationError("rig: no cameras")
         self.P = np.stack([c.P for c in self.cameras])  # (V, 3, 4)
-        # stacked for project(): one pass over all views instead of a Python loop per camera
+        # stacked for project(): all views in one pass of _to_pixels
         self._R = np.stack([c.R for c in self.cameras])       # (V, 3, 3)
         self._t = np.stack([c.t for c in self.cameras])       # (V, 3)
         self._K = np.stack([c.K for c in self.cameras])       # (V, 3, 3)
@@ -187,20 +192,7 @@ class Rig:
         X = np.asarray(X, dtype=float)
         if X.ndim != 2 or X.shape[1] != 3:
             raise GeometryError(f"3D points: expected shape (N, 3), got {X.shape}")
-        Xc = np.einsum("vij,nj->vni", self._R, X) + self._t[:, None]
-        z = Xc[..., 2]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            x, y = Xc[..., 0] / z, Xc[..., 1] / z
-        k1, k2, p1, p2, k3 = (d[:, None] for d in self._dist.T)
-        r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-        K = self._K
-        uv = np.stack([K[:, 0, 0, None] * xd + K[:, 0, 1, None] * yd + K[:, 0, 2, None],
-                       K[:, 1, 1, None] * yd + K[:, 1, 2, None]], axis=-1)
-        uv[z <= 0] = np.nan
-        return uv
+        return _to_pixels(np.einsum("vij,nj->vni", self._R, X) + self._t[:, None], self._K, self._dist)
 
     def undistort(self, uv: np.ndarray) -> np.ndarray:
         """(V, N, 2) distorted -> ideal pixels (V, N, 2)."""
