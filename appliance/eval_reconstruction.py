@@ -125,9 +125,8 @@ def _daemon_detection(cfg, clip, rig):
 
     stage = build_detector(cfg.model_copy(update={"detector": cfg.detector.model_copy(update={"type": "onnx"})}),
                            rig=rig)
-    r = cfg.reconstruct
     rec = Reconstructor.from_config(rig, cfg)
-    tracker = Tracker(r.smoothing, r.one_euro_min_cutoff_hz, r.one_euro_beta, r.hold_ms)
+    tracker = Tracker.from_config(cfg)
 
     class Frames:
         def __init__(self, i):
@@ -151,8 +150,7 @@ def _published(cfg, rig, clip, dets: dict, views) -> dict:
     views = list(views)
     sub = rig.subset([rig.names[v] for v in views])
     rec = Reconstructor.from_config(sub, cfg)
-    r = cfg.reconstruct
-    tracker = Tracker(r.smoothing, r.one_euro_min_cutoff_hz, r.one_euro_beta, r.hold_ms)
+    tracker = Tracker.from_config(cfg)
     err = {"wrist": [], "jaw": [], "shaft_deg": [], "jaw_angle_deg": []}
     for i in sorted(dets):
         out = tracker.update(rec([dets[i][v] for v in views], tracker.priors()), i / clip.fps)

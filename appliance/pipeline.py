@@ -67,9 +67,8 @@ class Pipeline:
             source, clip = build_source(cfg, clip, realtime=realtime)
         self.source, self.clip = source, clip
         self.detector = build_detector(cfg, clip, self.rig)
-        r = cfg.reconstruct
         self.reconstruct = Reconstructor.from_config(self.rig, cfg)
-        self.tracker = Tracker(r.smoothing, r.one_euro_min_cutoff_hz, r.one_euro_beta, r.hold_ms)
+        self.tracker = Tracker.from_config(cfg)
         self.publisher = publisher
         self.stats = LoopStats(self.rig.names, cfg.pipeline.warmup_frames)
         self.degrader = Degrader(cfg.pipeline.budget_ms)

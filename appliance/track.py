@@ -66,6 +66,12 @@ class Tracker:
         self.beans: list[_Track] = []
         self._next = [1, 1]
 
+    @classmethod
+    def from_config(cls, cfg) -> Tracker:
+        """From an ApplianceConfig's reconstruct section (smoothing, One-Euro, hold)."""
+        r = cfg.reconstruct
+        return cls(r.smoothing, r.one_euro_min_cutoff_hz, r.one_euro_beta, r.hold_ms)
+
     def _match(self, tracks, points, gate):
         """Greedy nearest assignment of points (N, 3) to tracks; -1 = new."""
         assign = [-1] * len(points)

@@ -108,8 +108,7 @@ def _bpe(cfg: ApplianceConfig, rig, stage, note: str, cap: Capture | None) -> Ch
     strict = Reconstructor(rig, reject_threshold_px=1e6, min_views=r.min_views,
                            association_threshold_px=4 * r.association_threshold_px,
                            kpt_conf_threshold=cfg.detector.kpt_conf_threshold)
-    live = Reconstructor(rig, r.reject_threshold_px, r.min_views, r.association_threshold_px,
-                         cfg.detector.kpt_conf_threshold)
+    live = Reconstructor.from_config(rig, cfg)
     total = n = live_total = live_n = detections = 0
     beans: list[tuple[float, int]] = []             # (BPE, views) per bean
     for fs in cap.samples:
