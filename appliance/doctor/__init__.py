@@ -20,7 +20,7 @@ import time
 
 from ..config import ApplianceConfig, load_config
 from ..errors import ApplianceError
-from .calibration import _bpe, _calibration, _ports
+from .calibration import SampleDetections, _bpe, _calibration, _ports
 from .cameras import _cameras, _capture, _exposure, _frames, _sync
 from .checks import (BLACK, BPE_FAIL_PX, BPE_SETS, BPE_WARN_PX, DISK_FAIL_BYTES, DISK_WARN_BYTES,
                      DISPLAY_WAIT_S, EXIT_CODES, FAIL, PASS, RATE_FAIL, RATE_WARN, SATURATED, SKIP,
@@ -81,8 +81,9 @@ def diagnose(cfg: ApplianceConfig, frames: int = 30, source=None, clip=None) -> 
         model, stage, note = _model(cfg, clip, cap)
     except Exception as exc:  # noqa: BLE001
         model, stage, note = [_crashed("model", exc)], None, "the model check failed"
-    checks += cal + [_guard("calibration.bpe", _bpe, cfg, rig, stage, note, cap),
-                     _guard("calibration.ports", _ports, cfg, rig, stage, cap)] + model
+    detections = SampleDetections(stage, cap)
+    checks += cal + [_guard("calibration.bpe", _bpe, cfg, rig, stage, note, cap, detections),
+                     _guard("calibration.ports", _ports, cfg, rig, stage, cap, detections)] + model
     checks.append(_guard("egl", _egl))
     zen = _guard("zenoh", _zenoh, cfg)
     checks += zen if isinstance(zen, list) else [zen]

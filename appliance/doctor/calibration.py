@@ -82,7 +82,22 @@ def _age(cfg: ApplianceConfig, path: Path | None) -> Check:
 MIN_BEAN_OBSERVATIONS = 10     # bean views in the sampled frame sets, to judge the rig by beans
 
 
-def _bpe(cfg: ApplianceConfig, rig, stage, note: str, cap: Capture | None) -> Check:
+class SampleDetections:
+    """The detect stage over the captured frame sets, run once for the checks that need it
+    (a check that crashes in it still fails only its own line)."""
+
+    def __init__(self, stage, cap: Capture | None):
+        self.stage, self.cap = stage, cap
+        self._dets: list | None = None
+
+    def __call__(self) -> list:
+        if self._dets is None:
+            self._dets = [self.stage.detect_frameset(fs) for fs in self.cap.samples]
+        return self._dets
+
+
+def _bpe(cfg: ApplianceConfig, rig, stage, note: str, cap: Capture | None,
+         detections: SampleDetections) -> Check:
     """The reprojection error of the current detections: a moved camera shows up here.
 
     Measured with every associated view kept (no rejection, a wide association
@@ -109,11 +124,10 @@ def _bpe(cfg: ApplianceConfig, rig, stage, note: str, cap: Capture | None) -> Ch
                            association_threshold_px=4 * r.association_threshold_px,
                            kpt_conf_threshold=cfg.detector.kpt_conf_threshold)
     live = Reconstructor.from_config(rig, cfg)
-    total = n = live_total = live_n = detections = 0
+    total = n = live_total = live_n = found = 0
     beans: list[tuple[float, int]] = []             # (BPE, views) per bean
-    for fs in cap.samples:
-        dets = stage.detect_frameset(fs)
-        detections += sum(len(d or []) for d in dets)
+    for dets in detections():
+        found += sum(len(d or []) for d in dets)
         a, b = strict(dets), live(dets)
         if a.bpe_count:
             total, n = total + a.bpe_px * a.bpe_count, n + a.bpe_count
@@ -124,7 +138,7 @@ def _bpe(cfg: ApplianceConfig, rig, stage, note: str, cap: Capture | None) -> Ch
     by = f" ({note})" if note else ""
     if not n:
         return Check("calibration.bpe", WARN, f"nothing reconstructed in {len(cap.samples)} frame sets "
-                     f"({detections} detections){by}",
+                     f"({found} detections){by}",
                      "put a grasper or beans where two cameras see them and run again")
     probe, bpe = "all points", total / n
     if bean_n >= MIN_BEAN_OBSERVATIONS:
@@ -146,7 +160,7 @@ def _bpe(cfg: ApplianceConfig, rig, stage, note: str, cap: Capture | None) -> Ch
     return Check("calibration.bpe", PASS, detail, data=data)
 
 
-def _ports(cfg: ApplianceConfig, rig, stage, cap: Capture | None) -> Check:
+def _ports(cfg: ApplianceConfig, rig, stage, cap: Capture | None, detections: SampleDetections) -> Check:
     """Do the tools seen now go through the configured trocar ports? A port list that is wrong
     (a box rebuilt, a typo, another rig frame) leaves every tool on eq. 1-2 alone, silently."""
     from ..reconstruct import Reconstructor
@@ -160,8 +174,8 @@ def _ports(cfg: ApplianceConfig, rig, stage, cap: Capture | None) -> Check:
     rec = Reconstructor.from_config(rig, cfg)
     used = [0] * len(r.ports)
     poses = 0
-    for fs in cap.samples:
-        for t in rec(stage.detect_frameset(fs)).tools:
+    for dets in detections():
+        for t in rec(dets).tools:
             if not np.isfinite(t.shaft_dir).all():
                 continue
             poses += 1
