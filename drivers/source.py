@@ -38,20 +38,17 @@ class EncodedFrame(Frame):
 
     def __init__(self, camera: str, jpeg: bytes, capture_ns: int, sequence: int):
         for k, v in (("camera", camera), ("capture_ns", capture_ns), ("sequence", sequence),
-                     ("jpeg", jpeg), ("_decoded", None)):
+                     ("jpeg", jpeg), ("_image", None), ("decoded", False)):
             object.__setattr__(self, k, v)
 
     @property
     def image(self) -> np.ndarray | None:
-        if self._decoded is None:
+        if not self.decoded:  # once, even when the bytes are bad
             import cv2
 
-            object.__setattr__(self, "_decoded", cv2.imdecode(np.frombuffer(self.jpeg, np.uint8), cv2.IMREAD_COLOR))
-        return self._decoded
-
-    @property
-    def decoded(self) -> bool:
-        return self._decoded is not None
+            object.__setattr__(self, "_image", cv2.imdecode(np.frombuffer(self.jpeg, np.uint8), cv2.IMREAD_COLOR))
+            object.__setattr__(self, "decoded", True)
+        return self._image
 
     def __repr__(self) -> str:
         return f"EncodedFrame({self.camera!r}, {len(self.jpeg)} B JPEG, {self.capture_ns}, {self.sequence})"
