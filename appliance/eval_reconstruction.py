@@ -55,6 +55,11 @@ def _collect(rig, clip, detect, kpt_conf: float):
     return tools, beans
 
 
+def _axis_deg(u: np.ndarray, axis: np.ndarray) -> float:
+    """Angle in degrees between a unit direction and the true unit axis, either sign."""
+    return float(np.degrees(np.arccos(min(1.0, abs(u @ axis)))))
+
+
 def _score(rig, views, tools, beans, threshold_px, ports=(), port_max_deg=30.0):
     sub = rig.subset([rig.names[v] for v in views])
     W, H = rig[0].size
@@ -86,10 +91,10 @@ def _score(rig, views, tools, beans, threshold_px, ports=(), port_max_deg=30.0):
                 ra = np.stack([sub[v].ray(uvf[v, 4 * n + 3][None])[0] for v in np.nonzero(ok)[0]])
                 u = shaft_direction(rw, ra)
                 if np.isfinite(u).all():
-                    err["shaft_deg"].append(np.degrees(np.arccos(min(1.0, abs(u @ tools[n][4])))))
+                    err["shaft_deg"].append(_axis_deg(u, tools[n][4]))
                     if len(ports):  # what the daemon publishes when the config gives the ports
                         up, _ = through_port(X[n, 2], oriented(u, X[n]), ports, port_max_deg)
-                        err["shaft_port_deg"].append(np.degrees(np.arccos(min(1.0, abs(up @ tools[n][4])))))
+                        err["shaft_port_deg"].append(_axis_deg(up, tools[n][4]))
             if np.isfinite(X[n, :3]).all():
                 da, db = X[n, 0] - X[n, 2], X[n, 1] - X[n, 2]
                 ang = np.degrees(np.arccos(np.clip(da @ db / np.linalg.norm(da) / np.linalg.norm(db), -1, 1)))
@@ -166,7 +171,7 @@ def _published(cfg, rig, clip, dets: dict, views) -> dict:
                       np.linalg.norm(k[[1, 0]] - g[[0, 1]], axis=1).max())
             err["jaw"].append(jaw)
             if np.isfinite(t.shaft_dir).all():
-                err["shaft_deg"].append(np.degrees(np.arccos(min(1.0, abs(t.shaft_dir @ truth.shaft_axis[j])))))
+                err["shaft_deg"].append(_axis_deg(t.shaft_dir, truth.shaft_axis[j]))
             if np.isfinite(t.jaw_angle_deg):
                 err["jaw_angle_deg"].append(abs(t.jaw_angle_deg - truth.opening_deg[j]))
     out = {"views": len(views), "tool_poses": len(err["wrist"])}
