@@ -42,6 +42,7 @@ import numpy as np
 
 from .errors import ModelError
 from .onnx_model import make_session, read_model_info
+from .windows import merge_refined
 
 log = logging.getLogger(__name__)
 
@@ -289,7 +290,7 @@ class Detector:
         for (v, j, _, _), (x0, y0, dets) in zip(jobs, found):
             cands = [d for d in dets if d.cls == 0]
             if cands:
-                out[v][j] = _merge(out[v][j], cands, x0, y0, *self.window_hw[::-1], images[v].shape[:2])
+                out[v][j] = merge_refined(out[v][j], cands, x0, y0, *self.window_hw[::-1], images[v].shape[:2])
         # two first-pass boxes of one grasper (one over its head, one over more of the tool) come
         # out of their windows as one: NMS once more
         for v in {v for v, *_ in jobs}:
@@ -415,40 +416,3 @@ class Detector:
     def warmup(self, views: int = 5, frame_hw: tuple[int, int] = (480, 640)) -> None:
         """Run a grey frame set once, so the first real frame set is not the slow one."""
         self.detect([np.full((*frame_hw, 3), PAD_VALUE, np.uint8)] * views)
-
-
-def _merge(first: Detection, cands: list[Detection], x0: int, y0: int, ww: int, wh: int,
-           frame_hw: tuple[int, int], edge: float = 2.0) -> Detection:
-    """The first-pass grasper with what its window saw (window pixels, offset x0, y0).
-
-    The window's grasper is the one whose head (jaws, wrist) lies nearest the first
-    pass's, within half the first box's diagonal (a window may cut the box, so boxes
-    are not compared). It gives the keypoints inside the window and the box sides
-    not cut by it."""
-    ref = first.keypoints[:3] - (x0, y0)
-    gate = 0.5 * float(np.hypot(first.box[2] - first.box[0], first.box[3] - first.box[1])) + 4.0
-
-    def head_dist(c: Detection) -> float:
-        k = c.keypoints[:3]
-        same = np.linalg.norm(k - ref, axis=1)
-        swapped = np.linalg.norm(k[[1, 0, 2]] - ref, axis=1)
-        return float(min(same.mean(), swapped.mean()))   # the jaw tips are unordered
-
-    dist = [head_dist(c) for c in cands]
-    best = int(np.argmin(dist))
-    if dist[best] > gate:
-        return first
-    c = cands[best]
-    fh, fw = frame_hw
-    inside = (c.keypoints[:, 0] > edge) & (c.keypoints[:, 0] < ww - edge) & \
-        (c.keypoints[:, 1] > edge) & (c.keypoints[:, 1] < wh - edge)
-    kp = np.where(inside[:, None], c.keypoints + (x0, y0), first.keypoints)
-    conf = np.where(inside, c.kpt_conf, first.kpt_conf)
-    # a box side at the window's edge (not the frame's) was cut by the window: keep the first pass's
-    cut = np.array([c.box[0] <= edge and x0 > 0, c.box[1] <= edge and y0 > 0,
-                    c.box[2] >= ww - edge and x0 + ww < fw, c.box[3] >= wh - edge and y0 + wh < fh])
-    b = np.where(cut, first.box, c.box + (x0, y0, x0, y0))
-    for a in (b, kp, conf):
-        a.setflags(write=False)
-    return Detection(0, first.score, b, kp, conf)
-

@@ -24,6 +24,7 @@ import numpy as np
 from .detect import Detection, Detector
 from .reconstruct import GRASPER, Reconstruction
 from .rig import Rig
+from .windows import head_centre, inside, to_frame
 
 
 class GuidedStage:
@@ -84,21 +85,21 @@ class GuidedStage:
                 self._beans[v] = [d for d in whole[v] if d.cls != GRASPER]
                 for t, head in enumerate(self._heads):  # the whole frame found this tool here
                     if np.isfinite(head[v]).all() and any(
-                            np.hypot(*(_head_centre(d) - head[v])) <= self.gate * min(ww, wh)
+                            np.hypot(*(head_centre(d) - head[v])) <= self.gate * min(ww, wh)
                             for d in whole[v] if d.cls == GRASPER):
                         seen[t] += 1
         for (t, v, cx, cy), (x0, y0, dets) in zip(jobs, found):
             fh, fw = images[v].shape[:2]
             # the grasper whose head is nearest where this tool's was (two tools' windows may
             # overlap), and near enough: a window that finds its tool elsewhere has lost it
-            tools = [(np.hypot(*(_head_centre(d) + (x0, y0) - (cx, cy))), i)
+            tools = [(np.hypot(*(head_centre(d) + (x0, y0) - (cx, cy))), i)
                      for i, d in enumerate(dets) if d.cls == GRASPER]
             if tools and min(tools)[0] <= self.gate * min(ww, wh):
-                out[v].append(_to_frame(dets[min(tools)[1]], x0, y0, ww, wh, fw, fh))
+                out[v].append(to_frame(dets[min(tools)[1]], x0, y0, ww, wh, fw, fh))
                 seen[t] += 1
-            beans = [_to_frame(d, x0, y0, ww, wh, fw, fh) for d in dets if d.cls != GRASPER]
+            beans = [to_frame(d, x0, y0, ww, wh, fw, fh) for d in dets if d.cls != GRASPER]
             if beans:  # the window's beans replace the held ones inside it
-                out[v] = [d for d in out[v] if d.cls == GRASPER or not _inside(d, x0, y0, ww, wh)] + beans
+                out[v] = [d for d in out[v] if d.cls == GRASPER or not inside(d, x0, y0, ww, wh)] + beans
         # one grasper found by two tools' windows (they overlap) is one grasper: keep the higher score
         radius = self.merge * min(ww, wh)
         for v in range(len(out)):
@@ -137,35 +138,10 @@ class GuidedStage:
         return close.mean() >= 0.5
 
 
-def _to_frame(d: Detection, x0: int, y0: int, ww: int, wh: int, fw: int, fh: int,
-              edge: float = 2.0) -> Detection:
-    """A window's detection in frame pixels; keypoints clipped at a window edge that is not the
-    frame's (the point lies beyond the window) get confidence 0."""
-    k = d.keypoints
-    cut = ((k[:, 0] <= edge) & (x0 > 0)) | ((k[:, 1] <= edge) & (y0 > 0)) | \
-        ((k[:, 0] >= ww - edge) & (x0 + ww < fw)) | ((k[:, 1] >= wh - edge) & (y0 + wh < fh))
-    box = d.box + (x0, y0, x0, y0)
-    kp = k + (x0, y0)
-    conf = np.where(cut, 0.0, d.kpt_conf)
-    for a in (box, kp, conf):
-        a.setflags(write=False)
-    return Detection(d.cls, d.score, box, kp, conf)
-
-
-def _head_centre(d: Detection) -> np.ndarray:
-    """Centre of the box around the keypoints: where ``observe`` centres a window."""
-    return (d.keypoints.min(axis=0) + d.keypoints.max(axis=0)) / 2
-
-
-def _inside(d: Detection, x0: int, y0: int, ww: int, wh: int) -> bool:
-    cx, cy = (d.box[0] + d.box[2]) / 2, (d.box[1] + d.box[3]) / 2
-    return x0 <= cx < x0 + ww and y0 <= cy < y0 + wh
-
-
 def _dedupe_tools(dets: list[Detection], radius_px: float) -> list[Detection]:
     tools = sorted((d for d in dets if d.cls == GRASPER), key=lambda d: -d.score)
     kept: list[Detection] = []
     for d in tools:
-        if all(np.linalg.norm(_head_centre(d) - _head_centre(k)) > radius_px for k in kept):
+        if all(np.linalg.norm(head_centre(d) - head_centre(k)) > radius_px for k in kept):
             kept.append(d)
     return kept + [d for d in dets if d.cls != GRASPER]

@@ -284,7 +284,7 @@ def _det(box, kps, conf=(0.9, 0.9, 0.9, 0.9), cls=0, score=0.8):
 
 
 def test_refine_merge_takes_the_window_inside_and_keeps_the_rest():
-    from appliance.detect import _merge
+    from appliance.windows import merge_refined as _merge
 
     first = _det([300, 200, 420, 300], [[400, 290], [410, 280], [350, 250], [305, 205]], (0.5,) * 4)
     # window at (200, 150) of size 320x256 (W x H); its view of the grasper, in window pixels:
