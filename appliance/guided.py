@@ -16,6 +16,12 @@ one was, or a grasper found in fewer than two views' windows.
 full pass in frame sets k with (k + v) % full_every == 0 and windows otherwise, so
 every frame set costs about the same (a full pass of all views is the latency p99
 otherwise). Early full passes still cover every view.
+
+``max_views``: between full passes, at most this many views are read per frame set
+(staggered full passes first, then windows, the views taken in turn from k), and
+the others are neither decoded nor run: with 10 views the triangulation has views
+to spare, and the frame budget does not. ``read(fs)`` decodes what the frame set's
+passes will read; ``detect_frameset(fs)`` runs them.
 """
 from __future__ import annotations
 
@@ -31,8 +37,11 @@ class GuidedStage:
     """``detect_frameset(fs)`` -> V lists of Detection; ``observe(rec)`` after tracking."""
 
     def __init__(self, detector: Detector, rig: Rig, full_every: int, min_views: int = 2,
-                 gate: float = 0.3, staggered: bool = False):
+                 gate: float = 0.3, staggered: bool = False, max_views: int = 0):
         self.staggered = bool(staggered)
+        self.max_views = int(max_views)   # 0: every view, every frame set
+        self.views_skipped = 0
+        self._plan: tuple[object, bool, list[int], list[bool]] | None = None  # (fs, full, staggered views, read)
         self._k = 0                    # frame sets seen: the stagger's phase
         self.detector = detector
         self.provider = detector.provider
@@ -53,10 +62,38 @@ class GuidedStage:
         return (self._force_full or self._since_full is None or not self._heads
                 or (not self.staggered and self._since_full + 1 >= self.full_every))
 
-    def detect_frameset(self, fs) -> list[list[Detection]]:
-        images = fs.images()
+    def _plan_for(self, fs) -> tuple[bool, list[int], list[bool]]:
+        """This frame set's passes, decided once: (a full pass of every view, the views with a
+        staggered full pass, which views are read at all)."""
+        if self._plan is not None and self._plan[0] is fs:
+            return self._plan[1:]
+        V = len(self.rig)
         self._k += 1
         if self._due_full():
+            plan = (True, [], [True] * V)
+        else:
+            full = [v for v in range(V) if (self._k + v) % self.full_every == 0] if self.staggered else []
+            win = [v for v in range(V) if v not in full and any(np.isfinite(h[v]).all() for h in self._heads)]
+            if self.max_views and len(full) + len(win) > self.max_views:
+                win = sorted(win, key=lambda v: (v - self._k) % V)[:max(self.max_views - len(full), 0)]
+            read = [v in full or v in win for v in range(V)]
+            plan = (False, full, read)
+        self._plan = (fs, *plan)
+        return plan
+
+    def read(self, fs) -> list[np.ndarray | None]:
+        """The images this frame set's passes will read, decoded; None for the views they skip."""
+        _, _, read = self._plan_for(fs)
+        frames = getattr(fs, "frames", None)
+        if frames is None:      # a frame set of plain images (bench, eval)
+            return [im if r else None for im, r in zip(fs.images(), read)]
+        return [f.image if r and f is not None else None for f, r in zip(frames, read)]
+
+    def detect_frameset(self, fs) -> list[list[Detection]]:
+        images = self.read(fs)
+        whole, full, read = self._plan_for(fs)
+        self._plan = None
+        if whole:
             dets = self.detector.detect(images)
             self._beans = [[d for d in v if d.cls != GRASPER] for v in dets]
             self._since_full, self._force_full = 0, False
@@ -64,9 +101,12 @@ class GuidedStage:
             return dets
         self._since_full += 1
         self.window_passes += 1
-        full = ([v for v in range(len(images)) if (self._k + v) % self.full_every == 0]
-                if self.staggered else [])
-        return self._windows(images, full)
+        self.views_skipped += read.count(False)
+        out = self._windows(images, full)
+        for v, r in enumerate(read):      # a view not read keeps its beans, not its graspers
+            if not r:
+                out[v] = list(self._beans[v])
+        return out
 
     def _windows(self, images, full: list[int] = ()) -> list[list[Detection]]:
         """Windows around the tracked tools, except in the views of ``full``: the whole frame."""

@@ -107,7 +107,7 @@ class Pipeline:
     def step(self, fs) -> Processed:
         started = time.monotonic_ns()
         t0 = time.perf_counter()
-        fs.images()                                                   # decode (MJPEG views)
+        self.detector.read(fs)                                        # decode what detect reads
         td = time.perf_counter()
         dets = self.detector.detect_frameset(fs)                      # detect
         t1 = time.perf_counter()
@@ -183,7 +183,8 @@ class Pipeline:
     def status(self) -> StatsMessage:
         snap = self.stats.snapshot(self.cfg.box, getattr(self.detector, "provider", ""))
         passes = {name: getattr(self.detector, attr) for name, attr in
-                  (("full", "full_passes"), ("windows", "window_passes")) if hasattr(self.detector, attr)}
+                  (("full", "full_passes"), ("windows", "window_passes"),
+                                                     ("views_skipped", "views_skipped")) if hasattr(self.detector, attr)}
         return StatsMessage(**snap, detector_passes=passes)
 
     # -- the loop ----------------------------------------------------------------

@@ -59,12 +59,13 @@ class Reconstruction:
     bpe_count: int
 
 
-def _anchor(det) -> np.ndarray:
-    """The point that identifies a detection across views: wrist for a grasper
-    (the jaws are unordered), the centre for a bean."""
-    if det.cls == GRASPER:
-        return np.asarray(det.keypoints[WRIST], float)
-    return np.asarray(det.keypoints, float).mean(axis=0)
+def _anchors(dets: list, cls: int) -> np.ndarray:
+    """(C, 2) the points that identify C detections of one class across views: the wrist for
+    a grasper (the jaws are unordered), the centre for a bean."""
+    if not dets:
+        return np.zeros((0, 2))
+    kp = np.array([d.keypoints for d in dets], float)    # (C, K, 2)
+    return kp[:, WRIST] if cls == GRASPER else kp.mean(axis=1)
 
 
 def oriented(u: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -125,7 +126,7 @@ class Reconstructor:
         """
         V = len(self.rig)
         pool = [[d for d in (detections[v] or []) if d.cls == cls] for v in range(V)]
-        und = [self.rig[v].undistort(np.array([_anchor(d) for d in p]).reshape(-1, 2)) for v, p in enumerate(pool)]
+        und = [self.rig[v].undistort(_anchors(p, cls)) for v, p in enumerate(pool)]
         free = [np.ones(len(p), bool) for p in pool]
         groups = []
         if priors is not None and len(priors):
@@ -324,9 +325,9 @@ class Reconstructor:
         uv = np.full((V, N, 2), np.nan)
         w = np.full((V, N), np.nan)
         for n, group in enumerate(groups):
-            for v, d in group.items():
-                uv[v, n] = _anchor(d)
-                w[v, n] = float(d.score)
+            views = list(group)
+            uv[views, n] = _anchors([group[v] for v in views], BEAN)
+            w[views, n] = [float(group[v].score) for v in views]
         tri = triangulate_robust(self.P, self.rig.undistort(uv), w, self.reject_px, self.min_views)
         err = np.linalg.norm(self.rig.project(tri.X) - uv, axis=-1)  # (V, N)
         out = []

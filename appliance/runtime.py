@@ -148,6 +148,9 @@ class OracleStage:
         self.clip = clip
         self.oracle = OracleDetector(noise_px, seed)
 
+    def read(self, fs) -> list:
+        return fs.images()
+
     def detect_frameset(self, fs) -> list[list]:
         truth = self.clip.truths[fs.sequence % len(self.clip.truths)]
         return self.oracle.detect_truth(truth, [f is not None for f in fs.frames])
@@ -163,6 +166,10 @@ class ModelStage:
         self.detector = detector
         self.provider = getattr(detector, "provider", "")
         self.full_passes = 0
+
+    def read(self, fs) -> list:
+        """Every view, decoded."""
+        return fs.images()
 
     def detect_frameset(self, fs) -> list[list]:
         self.full_passes += 1
@@ -187,7 +194,7 @@ def build_detector(cfg: ApplianceConfig, clip: Clip | None = None, rig: Rig | No
         from .guided import GuidedStage
 
         return GuidedStage(det, rig or build_rig(cfg), cfg.detector.full_every, cfg.reconstruct.min_views,
-                           staggered=cfg.detector.staggered)
+                           staggered=cfg.detector.staggered, max_views=cfg.detector.max_views)
     return ModelStage(det)
 
 

@@ -60,20 +60,19 @@ def dlt(P: np.ndarray, uv: np.ndarray, weights: np.ndarray | None = None,
     y = np.where(seen, uv[..., 1], 0.0)
     r1 = x[..., None] * Pn[:, None, 2, :] - Pn[:, None, 0, :]  # (V, N, 4)
     r2 = y[..., None] * Pn[:, None, 2, :] - Pn[:, None, 1, :]
-    scale = seen.astype(float)
-    if w is not None:
-        scale = scale * np.where(seen, w, 0.0)
-    depth = np.ones_like(scale)
+    # G^T G (eq. 5) as a weighted sum of each view's two rows' outer products (V, N, 4, 4), made
+    # once: a re-solve only re-weights them.
+    O = np.einsum("vni,vnj->vnij", r1, r1) + np.einsum("vni,vnj->vnij", r2, r2)
+    w2 = seen.astype(float) if w is None else np.where(seen, w, 0.0) ** 2
+    s2 = w2
     for it in range(iterations + 1):
-        s = (scale / depth)[..., None]
-        G = np.concatenate([r1 * s, r2 * s], axis=0).transpose(1, 0, 2)  # (N, 2V, 4)
-        # smallest eigenvector of G^T G (4x4): much cheaper than a batched SVD of G
-        _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", G, G))
+        # smallest eigenvector of the 4x4 G^T G: much cheaper than a batched SVD of G
+        _, vecs = np.linalg.eigh(np.einsum("vn,vnij->nij", s2, O))
         Yh = vecs[:, :, 0]
         if it < iterations:
             with np.errstate(invalid="ignore", divide="ignore"):
-                d = np.einsum("vj,nj->vn", Pn[:, 2, :], Yh / Yh[:, 3:4])
-            depth = np.where(np.isfinite(d) & (d > 1e-3), d, 1.0)
+                d = Pn[:, 2, :] @ (Yh / Yh[:, 3:4]).T             # (V, N) depth / 100
+            s2 = w2 / np.where(np.isfinite(d) & (d > 1e-3), d, 1.0) ** 2
     with np.errstate(invalid="ignore", divide="ignore"):
         Y = Yh[:, :3] / Yh[:, 3:4]
     X = Y * 100.0 + c
@@ -169,7 +168,9 @@ def _consensus(P, uv, w, seen, threshold_px: float, min_views: int) -> np.ndarra
     mask &= seen[None]
     mask = mask.transpose(1, 0, 2).reshape(V, H * n)            # (V, H*n): hypothesis h, point j
     uv_h = np.tile(uv, (1, H, 1))
-    Xh = dlt(P, np.where(mask[..., None], uv_h, np.nan), None if w is None else np.tile(w, (1, H)))
+    # hypotheses only score inliers: one depth re-weighting is enough (the refit below has two)
+    Xh = dlt(P, np.where(mask[..., None], uv_h, np.nan), None if w is None else np.tile(w, (1, H)),
+             iterations=1)
     err = _errors(P, Xh, uv_h).reshape(V, H, n)
     err = np.where(seen[:, None], np.nan_to_num(err, nan=np.inf), np.inf)
     inl = err <= threshold_px

@@ -33,7 +33,7 @@ from appliance.reconstruct import Reconstructor  # noqa: E402
 from appliance.runtime import ModelStage, build_rig, render_clip  # noqa: E402
 from appliance.track import Tracker  # noqa: E402
 
-# (name, full_every (negative: staggered), window, refine, input)
+# (name, full_every (negative: staggered), window, refine, input[, max_views])
 MODES = [
     ("full", 1, None, False, None),
     ("full+refine 160x224", 1, (160, 224), True, None),
@@ -47,6 +47,10 @@ MODES = [
     ("staggered 3 160x224", -3, (160, 224), False, None),
     ("staggered 4 160x224 input 224x288", -4, (160, 224), False, (224, 288)),
     ("staggered 3 160x224 input 224x288", -3, (160, 224), False, (224, 288)),
+    ("staggered 4 160x224 input 224x288 max 4 views", -4, (160, 224), False, (224, 288), 4),
+    ("staggered 4 160x224 input 224x288 max 6 views", -4, (160, 224), False, (224, 288), 6),
+    ("staggered 4 160x224 input 224x288 max 7 views", -4, (160, 224), False, (224, 288), 7),
+    ("staggered 4 160x224 input 224x288 max 8 views", -4, (160, 224), False, (224, 288), 8),
 ]
 
 
@@ -67,10 +71,11 @@ def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
     images = [[cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in s] for s in clip.jpegs]
     frames = min(frames, len(images))
     out = []
-    for name, every, window, refine, inp in MODES:
+    for name, every, window, refine, inp, *more in MODES:
         det = Detector(model, window_hw=window, refine=refine, **({"input_hw": inp} if inp else {}))
         # a negative full_every: staggered full passes (guided.py)
-        stage = GuidedStage(det, rig, abs(every), staggered=every < 0) if abs(every) > 1 else ModelStage(det)
+        stage = (GuidedStage(det, rig, abs(every), staggered=every < 0, max_views=more[0] if more else 0)
+                 if abs(every) > 1 else ModelStage(det))
         rec, tracker = Reconstructor.from_config(rig, cfg), Tracker()  # the shipped config's ports too
         err, ms, tools = {"jaw_mm": [], "wrist_mm": [], "shaft_deg": []}, [], []
         for i in range(frames):
@@ -85,12 +90,13 @@ def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
                 for key, e in zip(err, _errors(t, clip.truths[i].keypoints_3d)):
                     err[key].append(e)
         row = {"mode": name, "full_passes": getattr(stage, "full_passes", frames),
-               "window_passes": getattr(stage, "window_passes", 0), "tools_per_frame": float(np.mean(tools)),
+               "window_passes": getattr(stage, "window_passes", 0),
+               "views_read": 1 - getattr(stage, "views_skipped", 0) / (frames * len(rig)), "tools_per_frame": float(np.mean(tools)),
                **{k: float(np.nanmedian(v)) if v else None for k, v in err.items()},
                "detect_median_ms": float(np.median(ms)), "detect_p90_ms": float(np.percentile(ms, 90)),
                "detect_mean_ms": float(np.mean(ms))}
         print(f"{name:<34} full {row['full_passes']:3d} win {row['window_passes']:3d} tools {row['tools_per_frame']:.2f}"
-              f" | jaw {row['jaw_mm']:.2f} wrist {row['wrist_mm']:.2f} mm shaft {row['shaft_deg']:.2f} deg"
+              f" read {row['views_read']:.2f} | jaw {row['jaw_mm']:.2f} wrist {row['wrist_mm']:.2f} mm shaft {row['shaft_deg']:.2f} deg"
               f" | detect {row['detect_median_ms']:.1f} / {row['detect_p90_ms']:.1f} ms (mean {row['detect_mean_ms']:.1f})",
               flush=True)
         out.append(row)

@@ -115,6 +115,47 @@ def test_staggered_full_passes_rotate_over_the_views(fixed, rig):
     assert st.full_passes == 2
 
 
+def _encoded_frameset(seq: int, n: int = 5):
+    import cv2
+
+    from drivers.source import EncodedFrame, FrameSet
+
+    frames = tuple(EncodedFrame(f"cam{v}", cv2.imencode(".jpg", img)[1].tobytes(), 0, seq)
+                   for v, img in enumerate(_frames(n).images()))
+    return FrameSet(seq, 0, tuple(f.camera for f in frames), frames)
+
+
+def test_max_views_reads_some_views_in_turn_and_leaves_the_rest_encoded(fixed, rig):
+    """max_views 3, staggered every 3rd: per frame set the views with a full pass plus windows in
+    the next views in turn, 3 in all; the others are not decoded, have no grasper, keep their beans."""
+    det = Detector(fixed, window_hw=(256, 320))
+    st = GuidedStage(det, rig, full_every=3, staggered=True, max_views=3)
+    tool = np.array([[5, 0, 10], [-5, 0, 10], [0, 10, 15], [0, 40, 30]], float)
+    first = _encoded_frameset(0)
+    st.detect_frameset(first)              # k = 1: a full pass reads every view
+    assert all(f.decoded for f in first.frames)
+    held = [sum(d.cls == 1 for d in dets) for dets in st._beans]
+    counts = np.zeros(5, int)
+    for k in range(2, 8):
+        st.observe(_rec([tool]))
+        fs = _encoded_frameset(k)
+        images = st.read(fs)                   # the pipeline's decode stage
+        out = st.detect_frameset(fs)
+        read = [f.decoded for f in fs.frames]
+        assert read == [im is not None for im in images]
+        whole = [v for v in range(5) if (k + v) % 3 == 0]
+        win = sorted((v for v in range(5) if v not in whole), key=lambda v: (v - k) % 5)[:3 - len(whole)]
+        assert read == [v in whole or v in win for v in range(5)], k
+        for v in range(5):
+            tools = sum(d.cls == 0 for d in out[v])
+            assert tools == (2 if v in whole else 1 if v in win else 0)
+            if not read[v]:
+                assert sum(d.cls == 1 for d in out[v]) == held[v]
+        counts += read
+    assert (counts >= 3).all() and counts.sum() == 18    # every view read, 3 per frame set
+    assert st.views_skipped == 6 * 2
+
+
 def test_missing_view_gets_nothing(fixed, rig):
     det = Detector(fixed, window_hw=(256, 320))
     st = GuidedStage(det, rig, full_every=5)

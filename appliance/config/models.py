@@ -34,6 +34,10 @@ class Detector(Strict):
     # with full_every > 1: each view's full pass in its own frame set (view v when (k + v) %
     # full_every == 0), windows in the others, so every frame set costs about the same
     staggered: bool = False
+    # with full_every > 1: between full passes read at most this many views per frame set (the
+    # staggered full passes, then windows; the views in turn), the rest neither decoded nor run.
+    # 0: every view. For 10 views, where the triangulation has views to spare (guided.py).
+    max_views: int = Field(0, ge=0, le=64)
     # OKS per-keypoint constants k_i (paper eq. 7), per class: jaw, jaw, wrist, shaft for a
     # grasper; a bean's four slots all hold its centre, and a bean is ~15 px, so its k is wider
     # (k 0.1 of a 15 px bean: OKS 0.5 at ~1.8 px)
