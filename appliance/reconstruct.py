@@ -154,7 +154,7 @@ class Reconstructor:
         # every pair triangulated once; the greedy loop below only re-matches
         X = dlt(self.P, uv, iterations=1)
         proj = project(self.P, X)  # (V, H, 2)
-        pair_err = np.nan_to_num(np.linalg.norm(proj - uv, axis=-1), nan=0.0).max(axis=0)
+        pair_err = np.fmax(np.linalg.norm(proj - uv, axis=-1), 0.0).max(axis=0)  # fmax: NaN (unseen) -> 0
         pair_ok = np.isfinite(X[:, 0]) & (pair_err < self.assoc_px)
         while True:
             flat = np.concatenate(free)
@@ -197,11 +197,10 @@ class Reconstructor:
             if not len(pool[v]):
                 continue
             d = np.linalg.norm(proj[v][:, None, :] - und[v][None], axis=-1)  # (M, C)
-            d = np.nan_to_num(d, nan=np.inf)
-            for flat in np.argsort(d, axis=None):
-                m, c = np.unravel_index(flat, d.shape)
-                if d[m, c] > 2 * self.assoc_px:
-                    break
+            d = np.where(np.isnan(d), np.inf, d).ravel()
+            close = np.flatnonzero(d <= 2 * self.assoc_px)
+            for flat in close[np.argsort(d[close], kind="stable")].tolist():   # nearest first
+                m, c = divmod(flat, len(pool[v]))
                 if members[v, m] < 0 and free[v][c]:
                     members[v, m] = c
                     free[v][c] = False
@@ -256,7 +255,7 @@ class Reconstructor:
         both = np.concatenate([a, b], axis=1)  # (V, 2C, 2)
         X = dlt(self.P, both, iterations=1)
         err = np.linalg.norm(project(self.P, X) - both, axis=-1)  # (V, 2C)
-        err = np.nan_to_num(err, nan=1e3)
+        err = np.where(np.isnan(err), 1e3, err)
         total = np.minimum(err, 3 * self.reject_px).sum(axis=0)  # robust to one bad view
         return total[:C] + total[C:]
 
@@ -284,8 +283,8 @@ class Reconstructor:
         sv = [v for v in range(V) if np.isfinite(uv[v, WRIST]).all() and np.isfinite(uv[v, SHAFT]).all()]
         u = np.full(3, np.nan)
         if len(sv) >= 2:
-            rw = np.stack([self.rig[v].ray(uv[v, WRIST][None])[0] for v in sv])
-            ra = np.stack([self.rig[v].ray(uv[v, SHAFT][None])[0] for v in sv])
+            rays = np.stack([self.rig[v].ray(uv[v, [WRIST, SHAFT]]) for v in sv])   # (n, 2, 3)
+            rw, ra = rays[:, 0], rays[:, 1]
             u = oriented(shaft_direction(rw, ra, np.array([min(w[v, WRIST], w[v, SHAFT]) for v in sv])), X)
         u, port = through_port(X[WRIST], u, self.ports, self.port_max_deg)
         ang = np.nan

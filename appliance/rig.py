@@ -60,6 +60,7 @@ class Camera:
             object.__setattr__(self, k, v)
         for arr in (K, dist, R, t):
             arr.setflags(write=False)
+        object.__setattr__(self, "_ray_matrix", np.linalg.inv(K).T @ R)   # pixel [u v 1] -> world ray
 
     @property
     def P(self) -> np.ndarray:
@@ -93,8 +94,7 @@ class Camera:
     def ray(self, uv: np.ndarray) -> np.ndarray:
         """Distorted pixels (N, 2) -> unit viewing rays in world coordinates (N, 3)."""
         und = self.undistort(uv)
-        xy1 = np.hstack([und, np.ones((len(und), 1))]) @ np.linalg.inv(self.K).T
-        d = xy1 @ self.R  # R.T @ v for each row
+        d = np.hstack([und, np.ones((len(und), 1))]) @ self._ray_matrix  # R.T K^-1 [u v 1] per row
         return d / np.linalg.norm(d, axis=1, keepdims=True)
 
     def with_pose(self, R: np.ndarray, t: np.ndarray) -> "Camera":

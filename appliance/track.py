@@ -38,7 +38,7 @@ class OneEuro:
         prev = np.where(fresh, x, self.x)
         dx = (x - prev) / dt
         a_d = self._alpha(self.d_cutoff, dt)
-        self.dx = np.where(np.isfinite(dx), a_d * dx + (1 - a_d) * np.nan_to_num(self.dx), self.dx)
+        self.dx = np.where(np.isfinite(dx), a_d * dx + (1 - a_d) * np.where(np.isnan(self.dx), 0.0, self.dx), self.dx)
         cutoff = self.min_cutoff + self.beta * np.abs(self.dx)
         a = 1.0 / (1.0 + (1.0 / (2 * np.pi * cutoff)) / dt)
         out = np.where(np.isfinite(x), a * x + (1 - a) * prev, prev)
@@ -79,7 +79,7 @@ class Tracker:
             return assign
         ref = np.array([self._anchor(t.last) for t in tracks])
         d = np.linalg.norm(points[:, None] - ref[None], axis=-1)
-        d = np.nan_to_num(d, nan=np.inf)
+        d = np.where(np.isnan(d), np.inf, d)
         taken = set()
         for flat in np.argsort(d, axis=None):
             i, j = np.unravel_index(flat, d.shape)

@@ -172,7 +172,7 @@ def _consensus(P, uv, w, seen, threshold_px: float, min_views: int) -> np.ndarra
     Xh = dlt(P, np.where(mask[..., None], uv_h, np.nan), None if w is None else np.tile(w, (1, H)),
              iterations=1)
     err = _errors(P, Xh, uv_h).reshape(V, H, n)
-    err = np.where(seen[:, None], np.nan_to_num(err, nan=np.inf), np.inf)
+    err = np.where(seen[:, None] & ~np.isnan(err), err, np.inf)
     inl = err <= threshold_px
     score = inl.sum(axis=0) - np.minimum(err, threshold_px).sum(axis=0) / (threshold_px * (V + 1))
     score[~np.isfinite(Xh[:, 0]).reshape(H, n)] = -np.inf
@@ -181,7 +181,7 @@ def _consensus(P, uv, w, seen, threshold_px: float, min_views: int) -> np.ndarra
     inliers = inl[:, best, cols]                                 # (V, n)
     # refit on the inliers; views within the threshold of the refit are the answer
     Xr = dlt(P, np.where(inliers[..., None], uv, np.nan), w)
-    e = np.where(seen, np.nan_to_num(_errors(P, Xr, uv), nan=np.inf), np.inf)
+    e = np.where(seen, np.fmin(_errors(P, Xr, uv), np.inf), np.inf)  # fmin: NaN -> inf
     ok = np.isfinite(Xr[:, 0])
     refit = e <= threshold_px
     keep = np.where(ok & (refit.sum(axis=0) >= inliers.sum(axis=0)), refit, inliers)
