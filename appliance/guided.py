@@ -10,7 +10,8 @@ the grasper at full resolution, which is also what makes its keypoints precise.
 Beans move only when carried: between full passes each view keeps the beans of
 the last full pass, except inside the windows, where the window's beans replace
 them. A full pass comes early when tracking weakens: no grasper tracked after
-one was, or a grasper found in fewer than two views' windows.
+one was, a grasper found in fewer than two views' windows, or (staggered) graspers that
+no tracked tool explains in two views' whole frames: a second tool came in.
 
 ``staggered``: instead of every view's full pass in one frame set, view v has its
 full pass in frame sets k with (k + v) % full_every == 0 and windows otherwise, so
@@ -41,6 +42,7 @@ class GuidedStage:
         self.staggered = bool(staggered)
         self.max_views = int(max_views)   # 0: every view, every frame set
         self.views_skipped = 0
+        self._unexplained: dict[int, int] = {}    # view -> last frame set whose whole frame had a new grasper
         self._plan: tuple[object, bool, list[int], list[bool]] | None = None  # (fs, full, staggered views, read)
         self._k = 0                    # frame sets seen: the stagger's phase
         self.detector = detector
@@ -94,6 +96,7 @@ class GuidedStage:
         whole, full, read = self._plan_for(fs)
         self._plan = None
         if whole:
+            self._unexplained.clear()
             dets = self.detector.detect(images)
             self._beans = [[d for d in v if d.cls != GRASPER] for v in dets]
             self._since_full, self._force_full = 0, False
@@ -123,11 +126,20 @@ class GuidedStage:
                     continue
                 out[v] = whole[v]
                 self._beans[v] = [d for d in whole[v] if d.cls != GRASPER]
+                near = np.zeros(len(whole[v]), bool)
                 for t, head in enumerate(self._heads):  # the whole frame found this tool here
-                    if np.isfinite(head[v]).all() and any(
-                            np.hypot(*(head_centre(d) - head[v])) <= self.gate * min(ww, wh)
-                            for d in whole[v] if d.cls == GRASPER):
-                        seen[t] += 1
+                    if np.isfinite(head[v]).all():
+                        close = np.array([d.cls == GRASPER and np.hypot(*(head_centre(d) - head[v]))
+                                          <= self.gate * min(ww, wh) for d in whole[v]], bool)
+                        seen[t] += bool(close.any())
+                        near |= close
+                if any(d.cls == GRASPER and not n for d, n in zip(whole[v], near)):
+                    self._unexplained[v] = self._k
+            # A grasper that no tracked tool explains, in the whole frames of two views within one
+            # staggered round: a tool came in. One view alone cannot triangulate it, so all look.
+            recent = [v for v, k in self._unexplained.items() if self._k - k < self.full_every]
+            if len(recent) >= 2:
+                self._force_full = True
         for (t, v, cx, cy), (x0, y0, dets) in zip(jobs, found):
             fh, fw = images[v].shape[:2]
             # the grasper whose head is nearest where this tool's was (two tools' windows may

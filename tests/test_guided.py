@@ -20,6 +20,23 @@ def fixed(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def fixed_one(tmp_path_factory):
+    """The fixed model without its second grasper (the one at the frame's top edge)."""
+    return fixed_output_model(tmp_path_factory.mktemp("g1") / "fixed1.onnx", ANCHORS[:, :, :5], POSE_META)
+
+
+# The fixed model's grasper in a whole 640x480 frame: head centre (320, 224), jaw A at (300, 224).
+# In a 256x320 window centred there it lands at the window's corner (160, 96) + (150, 120).
+HEAD = np.array([320.0, 224.0])
+
+
+def _track_at_head(st, rig):
+    """One tracked tool whose head is where the fixed model's grasper is, in every view."""
+    st.observe(_rec([np.array([[5, 0, 10], [-5, 0, 10], [0, 10, 15], [0, 40, 30]], float)]))
+    st._heads = [np.tile(HEAD, (len(rig), 1))]
+
+
+@pytest.fixture(scope="module")
 def rig():
     return sim_rig()
 
@@ -95,24 +112,39 @@ def test_losing_a_tool_or_its_views_forces_a_full_pass(fixed, rig):
     assert st.full_passes >= 3
 
 
-def test_staggered_full_passes_rotate_over_the_views(fixed, rig):
+def test_staggered_full_passes_rotate_over_the_views(fixed_one, rig):
     """full_every 3, staggered: frame set k runs the whole frame in the views v with
-    (k + v) % 3 == 0 (the fixed model finds its 2 graspers there) and windows elsewhere (one)."""
-    det = Detector(fixed, window_hw=(256, 320))
+    (k + v) % 3 == 0 and a window elsewhere: the grasper lands where each puts it."""
+    det = Detector(fixed_one, window_hw=(256, 320))
     st = GuidedStage(det, rig, full_every=3, staggered=True)
     fs = _frames()
-    tool = np.array([[5, 0, 10], [-5, 0, 10], [0, 10, 15], [0, 40, 30]], float)
     st.detect_frameset(fs)                 # k = 1: nothing tracked yet, all views whole
     assert (st.full_passes, st.window_passes) == (1, 0)
     for k in range(2, 8):
-        st.observe(_rec([tool]))
+        _track_at_head(st, rig)
         out = st.detect_frameset(fs)
         whole = [v for v in range(5) if (k + v) % 3 == 0]
-        assert [sum(d.cls == 0 for d in dets) for dets in out] == [2 if v in whole else 1 for v in range(5)]
+        for v, dets in enumerate(out):
+            (tool,) = [d for d in dets if d.cls == 0]
+            np.testing.assert_allclose(tool.keypoints[0], [300, 224] if v in whole else [310, 216])
     assert (st.full_passes, st.window_passes) == (1, 6)
     st.observe(_rec([]))                    # the tool is lost: every view whole again
     st.detect_frameset(fs)
     assert st.full_passes == 2
+
+
+def test_staggered_a_new_grasper_in_two_views_brings_a_full_pass(fixed, fixed_one, rig):
+    """Staggered whole frames in views 1 and 4 (k = 2) find a grasper that the tracked tool does
+    not explain (the fixed model's second one, at the top edge): the next frame set looks
+    everywhere, since one view cannot triangulate it. Without it, the schedule goes on."""
+    for model, want in ((fixed, (2, 1)), (fixed_one, (1, 2))):
+        st = GuidedStage(Detector(model, window_hw=(256, 320)), rig, full_every=3, staggered=True)
+        fs = _frames()
+        st.detect_frameset(fs)             # k = 1: full
+        for _ in range(2):                 # k = 2: views 1 and 4 whole; k = 3: full or windows
+            _track_at_head(st, rig)
+            st.detect_frameset(fs)
+        assert (st.full_passes, st.window_passes) == want
 
 
 def _encoded_frameset(seq: int, n: int = 5):
@@ -125,19 +157,18 @@ def _encoded_frameset(seq: int, n: int = 5):
     return FrameSet(seq, 0, tuple(f.camera for f in frames), frames)
 
 
-def test_max_views_reads_some_views_in_turn_and_leaves_the_rest_encoded(fixed, rig):
+def test_max_views_reads_some_views_in_turn_and_leaves_the_rest_encoded(fixed_one, rig):
     """max_views 3, staggered every 3rd: per frame set the views with a full pass plus windows in
     the next views in turn, 3 in all; the others are not decoded, have no grasper, keep their beans."""
-    det = Detector(fixed, window_hw=(256, 320))
+    det = Detector(fixed_one, window_hw=(256, 320))
     st = GuidedStage(det, rig, full_every=3, staggered=True, max_views=3)
-    tool = np.array([[5, 0, 10], [-5, 0, 10], [0, 10, 15], [0, 40, 30]], float)
     first = _encoded_frameset(0)
     st.detect_frameset(first)              # k = 1: a full pass reads every view
     assert all(f.decoded for f in first.frames)
     held = [sum(d.cls == 1 for d in dets) for dets in st._beans]
     counts = np.zeros(5, int)
     for k in range(2, 8):
-        st.observe(_rec([tool]))
+        _track_at_head(st, rig)
         fs = _encoded_frameset(k)
         images = st.read(fs)                   # the pipeline's decode stage
         out = st.detect_frameset(fs)
@@ -147,8 +178,8 @@ def test_max_views_reads_some_views_in_turn_and_leaves_the_rest_encoded(fixed, r
         win = sorted((v for v in range(5) if v not in whole), key=lambda v: (v - k) % 5)[:3 - len(whole)]
         assert read == [v in whole or v in win for v in range(5)], k
         for v in range(5):
-            tools = sum(d.cls == 0 for d in out[v])
-            assert tools == (2 if v in whole else 1 if v in win else 0)
+            tools = [d.keypoints[0].tolist() for d in out[v] if d.cls == 0]
+            assert tools == ([[300, 224]] if v in whole else [[310, 216]] if v in win else [])
             if not read[v]:
                 assert sum(d.cls == 1 for d in out[v]) == held[v]
         counts += read
