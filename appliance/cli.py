@@ -93,7 +93,7 @@ def cmd_train(args) -> int:
 
     best = train(Path(args.data), Path(args.run), hours=args.hours, epochs=args.epochs,
                  imgsz=args.imgsz, batch=args.batch, scale=args.scale, seed=args.seed,
-                 init=Path(args.init) if args.init else None, lr0=args.lr0)
+                 init=Path(args.init) if args.init else None, lr0=args.lr0, kpt_channels=args.kpt_channels)
     if args.export:
         out = export(best, Path(args.export))
         print(f"exported {out} sha256 {sha256(out)}")
@@ -168,6 +168,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--export", default="", help="also export best.pt to this ONNX path")
     t.add_argument("--init", default="", help="start from these weights (fine-tuning stage)")
     t.add_argument("--lr0", type=float, default=None, help="initial learning rate (fine-tuning)")
+    t.add_argument("--kpt-channels", type=int, default=0,
+                   help="width of the keypoint branch of the head (0: Ultralytics' own, 12 at scale t)")
 
     from . import cli_more
 

@@ -34,6 +34,58 @@ def _offline_env(run: Path) -> None:
                       YOLO_VERBOSE="True")
 
 
+def widen_keypoint_head(channels: int) -> None:
+    """Make every Pose head built from now on (in this process) have ``channels`` in its keypoint
+    branch. Ultralytics sizes it max(P3 channels / 4, 3K): 12 at our scale, for 4 keypoints,
+    against 64 for the boxes; weights that fit load into it, the rest starts fresh. The exported
+    graph carries the width, so the runtime needs nothing."""
+    import torch.nn as nn
+    from ultralytics.nn.modules import head
+    from ultralytics.nn.modules.conv import Conv
+
+    stock = getattr(head.Pose, "_easyvis_stock_init", head.Pose.__init__)
+
+    def init(self, *args, **kwargs):
+        stock(self, *args, **kwargs)
+        ch = [seq[0].conv.in_channels for seq in self.cv4]
+        self.cv4 = nn.ModuleList(nn.Sequential(Conv(x, channels, 3), Conv(channels, channels, 3),
+                                               nn.Conv2d(channels, self.nk, 1)) for x in ch)
+
+    head.Pose._easyvis_stock_init = stock
+    head.Pose.__init__ = init
+
+
+def widen_checkpoint(src: Path, dst: Path, channels: int) -> Path:
+    """Weights ``src`` with their keypoint branch widened to ``channels``, function-preserving
+    (Net2Net): the old channels keep their weights, the new ones start random but reach the
+    output through zero weights, so the widened model predicts exactly what ``src`` did and
+    training adds capacity instead of relearning the keypoints from scratch."""
+    import torch
+    from ultralytics.nn.tasks import PoseModel
+
+    ck = torch.load(str(src), map_location="cpu", weights_only=False)
+    old = (ck.get("ema") or ck["model"]).float()
+    widen_keypoint_head(channels)
+    new = PoseModel(old.yaml, nc=old.model[-1].nc, data_kpt_shape=old.model[-1].kpt_shape, verbose=False)
+    new.load(old)                                          # everything but the keypoint branch
+    new.names = old.names
+    with torch.no_grad():
+        for a, b in zip(old.model[-1].cv4, new.model[-1].cv4):
+            c = a[0].conv.out_channels
+            for k in (0, 1):
+                b[k].conv.weight[:c, :a[k].conv.in_channels] = a[k].conv.weight
+                if k == 1:
+                    b[k].conv.weight[:c, c:] = 0           # old channels do not see new ones
+                for name in ("weight", "bias", "running_mean", "running_var"):
+                    getattr(b[k].bn, name)[:c] = getattr(a[k].bn, name)
+            b[2].weight.zero_()
+            b[2].weight[:, :c] = a[2].weight
+            b[2].bias.copy_(a[2].bias)
+    torch.save({"model": new, "train_args": ck.get("train_args", {}), "epoch": -1,
+                "date": ck.get("date"), "version": ck.get("version")}, str(dst))
+    return Path(dst)
+
+
 def model_yaml(run: Path, scale: str) -> Path:
     """Write yolov8-pose with only our scale (the name must not let Ultralytics guess one)."""
     import ultralytics
@@ -56,9 +108,10 @@ def model_yaml(run: Path, scale: str) -> Path:
 
 def train(data: Path, run: Path, hours: float = 1.5, epochs: int = 100, imgsz: int = 320,
           batch: int = 16, scale: str = "t", workers: int = 2, seed: int = 0,
-          init: Path | None = None, lr0: float | None = None) -> Path:
+          init: Path | None = None, lr0: float | None = None, kpt_channels: int = 0) -> Path:
     """Train (or resume) and return the best checkpoint. ``init``: start from these
-    weights (a second, fine-tuning stage) instead of the model YAML."""
+    weights (a second, fine-tuning stage) instead of the model YAML. ``kpt_channels``: a
+    keypoint branch this wide (widen_keypoint_head), 0 for Ultralytics' own."""
     data, run = Path(data).resolve(), Path(run).resolve()
     run.mkdir(parents=True, exist_ok=True)
     _offline_env(run)  # before the import: Ultralytics reads its settings dir at import
@@ -71,6 +124,10 @@ def train(data: Path, run: Path, hours: float = 1.5, epochs: int = 100, imgsz: i
     if not (data / "data.yaml").exists():
         raise ApplianceError(f"{data}: no data.yaml; make the dataset with "
                              f"`appliance dataset synth --out {data}`")
+    if kpt_channels:
+        widen_keypoint_head(kpt_channels)
+        if init and not (run / "train" / "weights" / "last.pt").exists():
+            init = widen_checkpoint(Path(init), run / f"init-kpt{kpt_channels}.pt", kpt_channels)
     last = run / "train" / "weights" / "last.pt"
     t0 = time.time()
     if last.exists():
