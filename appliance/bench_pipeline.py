@@ -106,7 +106,9 @@ def format_result(r: dict) -> str:
             f"dropped {r['frames_dropped']}, over budget {r['deadline_misses']}, degrade level {r['degrade_level_end']}\n"
             f"    stage ms median/p99: {st}"
             + (f" (detect passes: full {r['detector_passes'].get('full', 0)}, windows "
-               f"{r['detector_passes']['windows']})" if r.get("detector_passes", {}).get("windows") else "")
+               f"{r['detector_passes']['windows']}; views read per frame set "
+               f"{r['views'] - r['detector_passes'].get('views_skipped', 0) / max(r['frames_processed'], 1):.1f}"
+               f" of {r['views']})" if r.get("detector_passes", {}).get("windows") else "")
             + "\n"
             f"    display received {r['received']['views']} views, {r['received']['poses']} poses; "
             f"RSS {r['rss_mb']['first']:.0f} -> {r['rss_mb']['last']:.0f} MB (max {r['rss_mb']['max']:.0f})")
