@@ -34,12 +34,12 @@ def cmd_snapshot(args) -> int:
 
     from .runtime import build_rig
     from .sim import Simulator
-    from .sim.motion import BeanDrop
+    from .sim.motion import motion
 
     cfg = _config(args)
     rig = build_rig(cfg)
     sim = Simulator(rig)
-    fs = sim.render(BeanDrop(seed=cfg.sim.seed, marker=cfg.sim.marker).scene(args.time))
+    fs = sim.render(motion(cfg.sim.graspers, cfg.sim.seed, cfg.sim.marker).scene(args.time))
     ims = [v.image for v in fs.views]
     cols = 5 if len(ims) > 4 else len(ims)
     while len(ims) % cols:

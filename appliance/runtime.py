@@ -58,10 +58,10 @@ def render_clip(cfg: ApplianceConfig, rig: Rig | None = None, frames: int | None
                 return pickle.load(f)
         except Exception:  # a stale or truncated cache is simply re-rendered
             pass
-    from .sim.motion import BeanDrop
+    from .sim.motion import motion as task
 
     sim = Simulator(true_rig)
-    motion = BeanDrop(seed=cfg.sim.seed, marker=cfg.sim.marker)
+    motion = task(cfg.sim.graspers, cfg.sim.seed, cfg.sim.marker)
     jpegs, truths = [], []
     for i in range(n):
         fs = sim.render(motion.scene(1.0 + i / fps))

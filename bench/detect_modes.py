@@ -73,6 +73,8 @@ def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
     rig = build_rig(cfg)
     images = [[cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in s] for s in clip.jpegs]
     frames = min(frames, len(images))
+    # graspers the clip shows in two views or more (wrist visible), per frame set
+    in_view = [int(((c.visibility[:, :, 2] == 2).sum(axis=0) >= 2).sum()) for c in clip.truths[:frames]]
     out = []
     for name, every, window, refine, inp, *more in MODES:
         det = Detector(model, window_hw=window, refine=refine, **({"input_hw": inp} if inp else {}))
@@ -95,11 +97,12 @@ def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
         row = {"mode": name, "full_passes": getattr(stage, "full_passes", frames),
                "window_passes": getattr(stage, "window_passes", 0),
                "views_read": 1 - getattr(stage, "views_skipped", 0) / (frames * len(rig)), "tools_per_frame": float(np.mean(tools)),
+               "tools_in_view_per_frame": float(np.mean(in_view)),
                **{k: float(np.nanmedian(v)) if v else None for k, v in err.items()},
                "detect_median_ms": float(np.median(ms)), "detect_p90_ms": float(np.percentile(ms, 90)),
                "detect_mean_ms": float(np.mean(ms))}
         print(f"{name:<34} full {row['full_passes']:3d} win {row['window_passes']:3d} tools {row['tools_per_frame']:.2f}"
-              f" read {row['views_read']:.2f} | jaw {row['jaw_mm']:.2f} wrist {row['wrist_mm']:.2f} mm shaft {row['shaft_deg']:.2f} deg"
+              f" (in view {row['tools_in_view_per_frame']:.2f}) read {row['views_read']:.2f} | jaw {row['jaw_mm']:.2f} wrist {row['wrist_mm']:.2f} mm shaft {row['shaft_deg']:.2f} deg"
               f" | detect {row['detect_median_ms']:.1f} / {row['detect_p90_ms']:.1f} ms (mean {row['detect_mean_ms']:.1f})",
               flush=True)
         out.append(row)

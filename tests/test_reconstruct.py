@@ -169,3 +169,35 @@ def test_a_second_box_on_one_tool_is_not_a_second_tool(sim5, frames):
     assert np.linalg.norm(r.tools[0].keypoints_mm[2] - fs.truth.keypoints_3d[0, 2]) < 0.5
     rec.tool_merge_mm = 0.0
     assert len(rec(dets).tools) == 2
+
+
+def test_two_handed_clip_two_tracks_that_keep_their_ids(gl_ctx):
+    """The two-handed task (sim.graspers = 2) seen by both arrays: with 1 px noise every frame
+    set where both graspers are in two views or more gives two tools at their wrists, and each
+    keeps its track id from frame set to frame set (association by geometry, not list order)."""
+    from appliance.sim import Renderer, Simulator
+    from appliance.sim.motion import TwoHanded
+    from appliance.sim.rigs import sim_rig
+    from appliance.track import Tracker
+
+    rig = sim_rig(["left", "right"])
+    sim = Simulator(rig, Renderer(640, 480, ctx=gl_ctx))
+    task, rec, tracker = TwoHanded(seed=3), Reconstructor(rig, reject_threshold_px=10.0), Tracker()
+    ids, both = {0: set(), 1: set()}, 0
+    for i, t in enumerate(np.arange(3.0, 4.6, 1 / 15)):
+        fs = sim.render(task.scene(t))
+        truth = fs.truth.keypoints_3d                   # (2, 4, 3): right port's grasper first
+        raw = rec(OracleDetector(noise_px=1.0, seed=i).detect_truth(fs.truth), tracker.priors())
+        r = tracker.update(raw, t)
+        if ((fs.truth.visibility[:, :, 2] == 2).sum(axis=0) < 2).any():
+            continue
+        both += 1
+        assert len(raw.tools) == len(r.tools) == 2, t
+        for tool in raw.tools:
+            assert np.linalg.norm(truth[:, 2] - tool.keypoints_mm[2], axis=1).min() < 2.0, t
+        for tool in r.tools:                            # smoothed: it lags a fast tool by a few mm
+            d = np.linalg.norm(truth[:, 2] - tool.keypoints_mm[2], axis=1)
+            assert d.min() < 15.0 < d.max(), (t, d)
+            ids[int(np.argmin(d))].add(tool.track_id)
+    assert both >= 15
+    assert len(ids[0]) == len(ids[1]) == 1 and ids[0] != ids[1]

@@ -75,6 +75,8 @@ class Sim(Strict):
     fov_deg: float = Field(80.0, gt=10, lt=150)
     marker: bool = False    # the paper's coloured labelling band on the shaft
     seed: int = 0
+    # graspers in the clip: 1, or 2 (a second bean drop from the other port, half a cycle behind)
+    graspers: int = Field(1, ge=1, le=2)
 
 
 class Calibration(Strict):

@@ -3,6 +3,8 @@
 Bean drop: the grasper comes in from the port (entering the views from an
 edge), approaches a bean with open jaws, closes, lifts, carries it to a cup and
 opens; then the next bean. Hand tremor and roll make every cycle different.
+Two-handed: a second grasper does its own bean drop from the other port, with
+its own beans, half a cycle behind the first.
 """
 from __future__ import annotations
 
@@ -99,6 +101,25 @@ class BeanDrop:
         return Scene(graspers=(g,), beans=tuple(Bean(tuple(map(float, b)), float(y))
                                                 for b, y in zip(beans, self.yaw)),
                      time_s=t, cups_mm=CUPS, marker=self.marker)
+
+
+class TwoHanded:
+    """Two bean drops at once, one per port: ``scene(t)`` has both graspers (right port first)
+    and both sets of beans."""
+
+    def __init__(self, seed: int = 0, marker: bool = False):
+        self.a = BeanDrop(seed=seed, port="right", marker=marker)
+        self.b = BeanDrop(seed=seed + 1, port="left", marker=marker)
+
+    def scene(self, t: float) -> Scene:
+        a, b = self.a.scene(t), self.b.scene(t + CYCLE_S / 2)
+        return Scene(graspers=a.graspers + b.graspers, beans=a.beans + b.beans, time_s=t,
+                     cups_mm=CUPS, marker=a.marker)
+
+
+def motion(graspers: int = 1, seed: int = 0, marker: bool = False):
+    """The clip's task: one grasper's bean drop, or two at once."""
+    return TwoHanded(seed, marker) if graspers == 2 else BeanDrop(seed=seed, marker=marker)
 
 
 def random_scene(rng: np.random.Generator, marker: bool = True) -> Scene:
