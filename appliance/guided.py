@@ -18,11 +18,12 @@ full pass in frame sets k with (k + v) % full_every == 0 and windows otherwise, 
 every frame set costs about the same (a full pass of all views is the latency p99
 otherwise). Early full passes still cover every view.
 
-``max_views``: between full passes, at most this many views are read per frame set
-(staggered full passes first, then windows, the views taken in turn from k), and
-the others are neither decoded nor run: with 10 views the triangulation has views
-to spare, and the frame budget does not. ``read(fs)`` decodes what the frame set's
-passes will read; ``detect_frameset(fs)`` runs them.
+``max_windows``: between full passes, at most this many windows per frame set,
+shared round-robin by the tracked tools, each taking its views in turn from k; a
+view with neither a window nor a full pass is neither decoded nor run. With 10
+views the triangulation has views to spare, and the frame budget does not; a
+second tool then costs views per tool, not frame time. ``read(fs)`` decodes what
+the frame set's passes will read; ``detect_frameset(fs)`` runs them.
 """
 from __future__ import annotations
 
@@ -38,12 +39,12 @@ class GuidedStage:
     """``detect_frameset(fs)`` -> V lists of Detection; ``observe(rec)`` after tracking."""
 
     def __init__(self, detector: Detector, rig: Rig, full_every: int, min_views: int = 2,
-                 gate: float = 0.3, staggered: bool = False, max_views: int = 0):
+                 gate: float = 0.3, staggered: bool = False, max_windows: int = 0):
         self.staggered = bool(staggered)
-        self.max_views = int(max_views)   # 0: every view, every frame set
+        self.max_windows = int(max_windows)   # 0: one per tracked tool in every view it is in
         self.views_skipped = 0
         self._unexplained: dict[int, int] = {}    # view -> last frame set whose whole frame had a new grasper
-        self._plan: tuple[object, bool, list[int], list[bool]] | None = None  # (fs, full, staggered views, read)
+        self._plan: tuple | None = None  # (fs, *the passes): see _plan_for
         self._k = 0                    # frame sets seen: the stagger's phase
         self.detector = detector
         self.provider = detector.provider
@@ -64,28 +65,33 @@ class GuidedStage:
         return (self._force_full or self._since_full is None or not self._heads
                 or (not self.staggered and self._since_full + 1 >= self.full_every))
 
-    def _plan_for(self, fs) -> tuple[bool, list[int], list[bool]]:
+    def _plan_for(self, fs) -> tuple[bool, list[int], list[tuple[int, int]], list[bool]]:
         """This frame set's passes, decided once: (a full pass of every view, the views with a
-        staggered full pass, which views are read at all)."""
+        staggered full pass, the windows as (tool, view), which views are read at all)."""
         if self._plan is not None and self._plan[0] is fs:
             return self._plan[1:]
         V = len(self.rig)
         self._k += 1
         if self._due_full():
-            plan = (True, [], [True] * V)
+            plan = (True, [], [], [True] * V)
         else:
             full = [v for v in range(V) if (self._k + v) % self.full_every == 0] if self.staggered else []
-            win = [v for v in range(V) if v not in full and any(np.isfinite(h[v]).all() for h in self._heads)]
-            if self.max_views and len(full) + len(win) > self.max_views:
-                win = sorted(win, key=lambda v: (v - self._k) % V)[:max(self.max_views - len(full), 0)]
-            read = [v in full or v in win for v in range(V)]
-            plan = (False, full, read)
+            # per tool the views it projects into, in turn from k (each tool from its own offset,
+            # so two tools do not skip the same views); the budget taken round-robin over tools
+            cand = [sorted((v for v in range(V) if v not in full and np.isfinite(h[v]).all()),
+                           key=lambda v, t=t: (v - self._k - t * V // 2) % V)
+                    for t, h in enumerate(self._heads)]
+            jobs = [(t, c[r]) for r in range(V) for t, c in enumerate(cand) if r < len(c)]
+            if self.max_windows:
+                jobs = jobs[:self.max_windows]
+            read = [v in full or any(v == w for _, w in jobs) for v in range(V)]
+            plan = (False, full, sorted(jobs), read)
         self._plan = (fs, *plan)
         return plan
 
     def read(self, fs) -> list[np.ndarray | None]:
         """The images this frame set's passes will read, decoded; None for the views they skip."""
-        _, _, read = self._plan_for(fs)
+        *_, read = self._plan_for(fs)
         frames = getattr(fs, "frames", None)
         if frames is None:      # a frame set of plain images (bench, eval)
             return [im if r else None for im, r in zip(fs.images(), read)]
@@ -93,7 +99,7 @@ class GuidedStage:
 
     def detect_frameset(self, fs) -> list[list[Detection]]:
         images = self.read(fs)
-        whole, full, read = self._plan_for(fs)
+        whole, full, jobs, read = self._plan_for(fs)
         self._plan = None
         if whole:
             self._unexplained.clear()
@@ -105,16 +111,17 @@ class GuidedStage:
         self._since_full += 1
         self.window_passes += 1
         self.views_skipped += read.count(False)
-        out = self._windows(images, full)
+        out = self._windows(images, full, jobs)
         for v, r in enumerate(read):      # a view not read keeps its beans, not its graspers
             if not r:
                 out[v] = list(self._beans[v])
         return out
 
-    def _windows(self, images, full: list[int] = ()) -> list[list[Detection]]:
-        """Windows around the tracked tools, except in the views of ``full``: the whole frame."""
-        jobs = [(t, v, float(c[0]), float(c[1])) for t, head in enumerate(self._heads)
-                for v, c in enumerate(head) if np.isfinite(c).all() and images[v] is not None and v not in full]
+    def _windows(self, images, full: list[int], windows: list[tuple[int, int]]) -> list[list[Detection]]:
+        """The ``windows`` (tool, view) around the tracked tools, and the whole frame in the views
+        of ``full``."""
+        jobs = [(t, v, float(self._heads[t][v, 0]), float(self._heads[t][v, 1]))
+                for t, v in windows if images[v] is not None]
         found = self.detector.detect_windows(images, [(v, x, y) for _, v, x, y in jobs])
         wh, ww = self.detector.window_hw
         out: list[list[Detection]] = [[] if im is None else list(self._beans[v]) for v, im in enumerate(images)]

@@ -8,8 +8,8 @@ every N frame sets, windows between; appliance/guided.py) with two window sizes,
 staggered full passes, and another full-pass input. The reconstruction is the
 config's (its trocar ports too). Per mode: full and window passes run, tracked tools
 per frame set (the clip has one), median 3D error of the jaw tips and wrist (mm) and
-of the shaft direction (degrees), detect time median and p90 (ms). The config's
-views, 640x480.
+of the shaft direction (degrees), the correlation of the measured jaw opening with the true
+one (r), detect time median and p90 (ms). The config's views, 640x480.
 """
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ from appliance.reconstruct import Reconstructor  # noqa: E402
 from appliance.runtime import ModelStage, build_rig, render_clip  # noqa: E402
 from appliance.track import Tracker  # noqa: E402
 
-# (name, full_every (negative: staggered), window, refine, input[, max_views])
+# (name, full_every (negative: staggered), window, refine, input[, max_windows])
 MODES = [
     ("full", 1, None, False, None),
     ("full+refine 160x224", 1, (160, 224), True, None),
@@ -49,12 +49,18 @@ MODES = [
     ("staggered 3 160x224 input 224x288", -3, (160, 224), False, (224, 288)),
     ("staggered 6 160x224 input 224x288", -6, (160, 224), False, (224, 288)),
     ("staggered 8 160x224 input 224x288", -8, (160, 224), False, (224, 288)),
-    ("staggered 6 160x224 input 224x288 max 8 views", -6, (160, 224), False, (224, 288), 8),
-    ("staggered 4 160x224 input 224x288 max 4 views", -4, (160, 224), False, (224, 288), 4),
-    ("staggered 4 160x224 input 224x288 max 6 views", -4, (160, 224), False, (224, 288), 6),
-    ("staggered 4 160x224 input 224x288 max 7 views", -4, (160, 224), False, (224, 288), 7),
-    ("staggered 4 160x224 input 224x288 max 8 views", -4, (160, 224), False, (224, 288), 8),
+    ("staggered 4 160x224 input 224x288 max 3 windows", -4, (160, 224), False, (224, 288), 3),
+    ("staggered 4 160x224 input 224x288 max 4 windows", -4, (160, 224), False, (224, 288), 4),
+    ("staggered 4 160x224 input 224x288 max 5 windows", -4, (160, 224), False, (224, 288), 5),
+    ("staggered 4 160x224 input 224x288 max 6 windows", -4, (160, 224), False, (224, 288), 6),
+    ("staggered 6 160x224 input 224x288 max 6 windows", -6, (160, 224), False, (224, 288), 6),
 ]
+
+
+def _corr(pairs) -> float:
+    """Pearson correlation of (measured, true) pairs that are both finite; NaN if too few."""
+    a = np.array([p for p in pairs if np.isfinite(p).all()], float).reshape(-1, 2)
+    return float(np.corrcoef(a.T)[0, 1]) if len(a) > 2 and a.std(axis=0).min() > 0 else float("nan")
 
 
 def _errors(tool, truth) -> tuple[float, float, float]:
@@ -69,7 +75,7 @@ def _errors(tool, truth) -> tuple[float, float, float]:
 
 def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
     cfg = load_config(config)
-    clip = render_clip(cfg)
+    clip = render_clip(cfg, frames=max(frames, cfg.source.fake.clip_frames))  # --frames beyond the clip: a longer one
     rig = build_rig(cfg)
     images = [[cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in s] for s in clip.jpegs]
     frames = min(frames, len(images))
@@ -79,10 +85,11 @@ def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
     for name, every, window, refine, inp, *more in MODES:
         det = Detector(model, window_hw=window, refine=refine, **({"input_hw": inp} if inp else {}))
         # a negative full_every: staggered full passes (guided.py)
-        stage = (GuidedStage(det, rig, abs(every), staggered=every < 0, max_views=more[0] if more else 0)
+        stage = (GuidedStage(det, rig, abs(every), staggered=every < 0, max_windows=more[0] if more else 0)
                  if abs(every) > 1 else ModelStage(det))
         rec, tracker = Reconstructor.from_config(rig, cfg), Tracker()  # the shipped config's ports too
         err, ms, tools = {"jaw_mm": [], "wrist_mm": [], "shaft_deg": []}, [], []
+        angles = []     # (measured, true) jaw opening, degrees
         for i in range(frames):
             fs = SimpleNamespace(images=lambda i=i: images[i])
             t0 = time.perf_counter()
@@ -91,18 +98,22 @@ def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
             r = tracker.update(rec(dets, tracker.priors()), i / clip.fps)
             stage.observe(r)
             tools.append(len(r.tools))
+            truth = clip.truths[i]
             for t in r.tools:
-                for key, e in zip(err, _errors(t, clip.truths[i].keypoints_3d)):
+                for key, e in zip(err, _errors(t, truth.keypoints_3d)):
                     err[key].append(e)
+                g = np.argmin([np.nanmean(np.linalg.norm(k - t.keypoints_mm, axis=1)) for k in truth.keypoints_3d])
+                angles.append((t.jaw_angle_deg, truth.opening_deg[g]))
         row = {"mode": name, "full_passes": getattr(stage, "full_passes", frames),
                "window_passes": getattr(stage, "window_passes", 0),
                "views_read": 1 - getattr(stage, "views_skipped", 0) / (frames * len(rig)), "tools_per_frame": float(np.mean(tools)),
                "tools_in_view_per_frame": float(np.mean(in_view)),
                **{k: float(np.nanmedian(v)) if v else None for k, v in err.items()},
                "detect_median_ms": float(np.median(ms)), "detect_p90_ms": float(np.percentile(ms, 90)),
-               "detect_mean_ms": float(np.mean(ms))}
+               "detect_mean_ms": float(np.mean(ms)), "jaw_angle_corr": _corr(angles)}
         print(f"{name:<34} full {row['full_passes']:3d} win {row['window_passes']:3d} tools {row['tools_per_frame']:.2f}"
               f" (in view {row['tools_in_view_per_frame']:.2f}) read {row['views_read']:.2f} | jaw {row['jaw_mm']:.2f} wrist {row['wrist_mm']:.2f} mm shaft {row['shaft_deg']:.2f} deg"
+              f" jaw angle r {row['jaw_angle_corr']:.2f}"
               f" | detect {row['detect_median_ms']:.1f} / {row['detect_p90_ms']:.1f} ms (mean {row['detect_mean_ms']:.1f})",
               flush=True)
         out.append(row)

@@ -157,11 +157,11 @@ def _encoded_frameset(seq: int, n: int = 5):
     return FrameSet(seq, 0, tuple(f.camera for f in frames), frames)
 
 
-def test_max_views_reads_some_views_in_turn_and_leaves_the_rest_encoded(fixed_one, rig):
-    """max_views 3, staggered every 3rd: per frame set the views with a full pass plus windows in
-    the next views in turn, 3 in all; the others are not decoded, have no grasper, keep their beans."""
+def test_max_windows_reads_some_views_in_turn_and_leaves_the_rest_encoded(fixed_one, rig):
+    """max_windows 2, staggered every 3rd: per frame set the views with a full pass plus windows
+    in the next 2 views in turn; the others are not decoded, have no grasper, keep their beans."""
     det = Detector(fixed_one, window_hw=(256, 320))
-    st = GuidedStage(det, rig, full_every=3, staggered=True, max_views=3)
+    st = GuidedStage(det, rig, full_every=3, staggered=True, max_windows=2)
     first = _encoded_frameset(0)
     st.detect_frameset(first)              # k = 1: a full pass reads every view
     assert all(f.decoded for f in first.frames)
@@ -175,7 +175,7 @@ def test_max_views_reads_some_views_in_turn_and_leaves_the_rest_encoded(fixed_on
         read = [f.decoded for f in fs.frames]
         assert read == [im is not None for im in images]
         whole = [v for v in range(5) if (k + v) % 3 == 0]
-        win = sorted((v for v in range(5) if v not in whole), key=lambda v: (v - k) % 5)[:3 - len(whole)]
+        win = sorted((v for v in range(5) if v not in whole), key=lambda v: (v - k) % 5)[:2]
         assert read == [v in whole or v in win for v in range(5)], k
         for v in range(5):
             tools = [d.keypoints[0].tolist() for d in out[v] if d.cls == 0]
@@ -183,8 +183,22 @@ def test_max_views_reads_some_views_in_turn_and_leaves_the_rest_encoded(fixed_on
             if not read[v]:
                 assert sum(d.cls == 1 for d in out[v]) == held[v]
         counts += read
-    assert (counts >= 3).all() and counts.sum() == 18    # every view read, 3 per frame set
-    assert st.views_skipped == 6 * 2
+    assert (counts >= 3).all() and counts.sum() == 10 + 12   # every view read; 6 frame sets
+    assert st.views_skipped == 30 - 22
+
+
+def test_max_windows_are_shared_by_the_tools_each_in_its_own_turn(fixed_one, rig):
+    """Two tracked tools, 4 windows: 2 each, tool 0 from view k on, tool 1 from half the views
+    further, so the two skip different views; a view neither uses is not read."""
+    st = GuidedStage(Detector(fixed_one, window_hw=(256, 320)), rig, full_every=5, max_windows=4)
+    fs = _frames()
+    st.detect_frameset(fs)                 # k = 1: full
+    _track_at_head(st, rig)
+    st._heads = st._heads * 2              # the same head twice: two tools as far as the plan goes
+    whole, full, jobs, read = st._plan_for(fs)       # k = 2
+    assert not whole and full == []
+    assert jobs == [(0, 2), (0, 3), (1, 0), (1, 4)]
+    assert read == [True, False, True, True, True]
 
 
 def test_missing_view_gets_nothing(fixed, rig):

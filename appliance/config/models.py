@@ -34,10 +34,12 @@ class Detector(Strict):
     # with full_every > 1: each view's full pass in its own frame set (view v when (k + v) %
     # full_every == 0), windows in the others, so every frame set costs about the same
     staggered: bool = False
-    # with full_every > 1: between full passes read at most this many views per frame set (the
-    # staggered full passes, then windows; the views in turn), the rest neither decoded nor run.
-    # 0: every view. For 10 views, where the triangulation has views to spare (guided.py).
-    max_views: int = Field(0, ge=0, le=64)
+    # with full_every > 1: between full passes at most this many windows per frame set, shared by
+    # the tracked tools, each taking its views in turn; a view with neither a window nor a full
+    # pass is neither decoded nor run. 0: one window per tool in every view it is in. For 10
+    # views, where the triangulation has views to spare: a second tool then costs views per tool,
+    # not frame time (guided.py).
+    max_windows: int = Field(0, ge=0, le=256)
     # OKS per-keypoint constants k_i (paper eq. 7), per class: jaw, jaw, wrist, shaft for a
     # grasper; a bean's four slots all hold its centre, and a bean is ~15 px, so its k is wider
     # (k 0.1 of a 15 px bean: OKS 0.5 at ~1.8 px)
