@@ -53,6 +53,7 @@ MODES = [
     ("staggered 4 160x224 input 224x288 max 4 windows", -4, (160, 224), False, (224, 288), 4),
     ("staggered 4 160x224 input 224x288 max 5 windows", -4, (160, 224), False, (224, 288), 5),
     ("staggered 4 160x224 input 224x288 max 6 windows", -4, (160, 224), False, (224, 288), 6),
+    ("staggered 4 160x224 input 224x288 max 8 windows", -4, (160, 224), False, (224, 288), 8),
     ("staggered 6 160x224 input 224x288 max 6 windows", -6, (160, 224), False, (224, 288), 6),
 ]
 
