@@ -11,7 +11,8 @@ Beans move only when carried: between full passes each view keeps the beans of
 the last full pass, except inside the windows, where the window's beans replace
 them. A full pass comes early when tracking weakens: no grasper tracked after
 one was, a grasper found in fewer than two views' windows, or (staggered) graspers that
-no tracked tool explains in two views' whole frames: a second tool came in.
+no tracked tool explains in two views' whole frames, agreeing on one 3D wrist: a second
+tool came in.
 
 ``staggered``: instead of every view's full pass in one frame set, view v has its
 full pass in frame sets k with (k + v) % full_every == 0 and windows otherwise, so
@@ -27,11 +28,14 @@ the frame set's passes will read; ``detect_frameset(fs)`` runs them.
 """
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from .detect import Detection, Detector
-from .reconstruct import GRASPER, Reconstruction
+from .reconstruct import GRASPER, WRIST, Reconstruction
 from .rig import Rig
+from .triangulate import dlt, project
 from .windows import head_centre, inside, to_frame
 
 
@@ -43,7 +47,9 @@ class GuidedStage:
         self.staggered = bool(staggered)
         self.max_windows = int(max_windows)   # 0: one per tracked tool in every view it is in
         self.views_skipped = 0
-        self._unexplained: dict[int, int] = {}    # view -> last frame set whose whole frame had a new grasper
+        # view -> (frame set, (n, 2) wrists) of the graspers no tracked tool explained in its whole frame
+        self._unexplained: dict[int, tuple[int, np.ndarray]] = {}
+        self.came_in_px = 30.0         # two such wrists that triangulate within this: one new tool
         self._plan: tuple | None = None  # (fs, *the passes): see _plan_for
         self._k = 0                    # frame sets seen: the stagger's phase
         self.detector = detector
@@ -140,12 +146,10 @@ class GuidedStage:
                                           <= self.gate * min(ww, wh) for d in whole[v]], bool)
                         seen[t] += bool(close.any())
                         near |= close
-                if any(d.cls == GRASPER and not n for d, n in zip(whole[v], near)):
-                    self._unexplained[v] = self._k
-            # A grasper that no tracked tool explains, in the whole frames of two views within one
-            # staggered round: a tool came in. One view alone cannot triangulate it, so all look.
-            recent = [v for v, k in self._unexplained.items() if self._k - k < self.full_every]
-            if len(recent) >= 2:
+                new = [d.keypoints[WRIST] for d, n in zip(whole[v], near) if d.cls == GRASPER and not n]
+                if new:
+                    self._unexplained[v] = (self._k, np.array(new, float))
+            if self._came_in():
                 self._force_full = True
         for (t, v, cx, cy), (x0, y0, dets) in zip(jobs, found):
             fh, fw = images[v].shape[:2]
@@ -166,6 +170,24 @@ class GuidedStage:
         if any(n < self.min_views for n in seen):
             self._force_full = True
         return out
+
+    def _came_in(self) -> bool:
+        """A tool came in: graspers that no tracked tool explains, in the whole frames of two
+        views within one staggered round, whose wrists triangulate to one point (a false
+        detection seldom agrees with another view's). One view cannot triangulate a new tool,
+        so then every view looks."""
+        recent = [(v, uv) for v, (k, uv) in self._unexplained.items() if self._k - k < self.full_every]
+        V = len(self.rig)
+        for (a, uva), (b, uvb) in itertools.combinations(recent, 2):
+            ia, ib = np.meshgrid(np.arange(len(uva)), np.arange(len(uvb)), indexing="ij")
+            uv = np.full((V, ia.size, 2), np.nan)
+            uv[a], uv[b] = uva[ia.ravel()], uvb[ib.ravel()]
+            und = self.rig.undistort(uv)
+            X = dlt(self.rig.P, und, iterations=0)
+            err = np.linalg.norm(project(self.rig.P, X)[[a, b]] - und[[a, b]], axis=-1).max(axis=0)
+            if (err <= self.came_in_px).any():
+                return True
+        return False
 
     # -- where to look next ----------------------------------------------------------------------
     def observe(self, rec: Reconstruction) -> None:

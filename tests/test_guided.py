@@ -252,3 +252,24 @@ def test_guided_matches_full_passes_on_the_simulated_clip():
     # one grasper in the clip: windows must not breed phantom tools, nor lose accuracy
     assert g_tools <= max(1.2, full_tools + 0.1), (g_tools, full_tools)
     assert g_err <= 1.25 * full_err + 0.5, (g_err, full_err)
+
+
+def test_staggered_new_graspers_that_disagree_in_3d_bring_no_full_pass(fixed):
+    """Both arrays, staggered every 5th: at k = 2 the whole frames are views 3 (left array) and
+    8 (right array), looking at the box from opposite sides. The fixed model's second grasper
+    sits at the same pixel in both, which is no single point in 3D: a false detection, not a
+    tool that came in, so the windows go on. At k = 3 views 2 and 7 add theirs, and 2 and 3,
+    neighbours in one array, agree: the next frame set looks everywhere."""
+    from appliance.sim.rigs import sim_rig
+
+    rig10 = sim_rig(["left", "right"])
+    st = GuidedStage(Detector(fixed, window_hw=(256, 320)), rig10, full_every=5, staggered=True)
+    fs = _frames(10)
+    st.detect_frameset(fs)                 # k = 1: full
+    _track_at_head(st, rig10)
+    st.detect_frameset(fs)                 # k = 2: views 3 and 8 whole
+    assert sorted(st._unexplained) == [3, 8] and not st._force_full
+    _track_at_head(st, rig10)
+    st.detect_frameset(fs)                 # k = 3: windows; views 2 and 7 whole
+    assert (st.full_passes, st.window_passes) == (1, 2)
+    assert sorted(st._unexplained) == [2, 3, 7, 8] and st._force_full
