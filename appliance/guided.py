@@ -19,6 +19,9 @@ full pass in frame sets k with (k + v) % full_every == 0 and windows otherwise, 
 every frame set costs about the same (a full pass of all views is the latency p99
 otherwise). Early full passes still cover every view.
 
+Searching (staggered, both arrays): while nothing is tracked, half the views have
+their whole frame each frame set, in turn, instead of every view.
+
 ``max_windows``: between full passes, at most this many windows per frame set,
 shared round-robin by the tracked tools, each taking its views in turn from k; a
 view with neither a window nor a full pass is neither decoded nor run. With 10
@@ -59,7 +62,7 @@ class GuidedStage:
         self.min_views = int(min_views)
         self.gate = float(gate)        # of the window's short side: how far a tool may have moved
         self.merge = 0.15              # of the window's short side: two heads closer are one tool
-        self.full_passes = self.window_passes = 0
+        self.full_passes = self.window_passes = self.search_passes = 0
         self._since_full: int | None = None       # None: no full pass yet
         self._force_full = True
         self._beans: list[list[Detection]] = [[] for _ in range(len(rig))]
@@ -67,6 +70,12 @@ class GuidedStage:
         self._sizes = np.array([c.size for c in rig.cameras], float)   # (V, 2) width, height
 
     # -- the schedule ----------------------------------------------------------------------------
+    def _searching(self) -> bool:
+        """Nothing tracked since the last full pass, with both arrays: the search for a tool
+        looks at half the views a frame set, in turn (two views that see it triangulate it)."""
+        return (self.staggered and len(self.rig) > 5 and not self._heads and not self._force_full
+                and self._since_full is not None)
+
     def _due_full(self) -> bool:
         return (self._force_full or self._since_full is None or not self._heads
                 or (not self.staggered and self._since_full + 1 >= self.full_every))
@@ -78,7 +87,10 @@ class GuidedStage:
             return self._plan[1:]
         V = len(self.rig)
         self._k += 1
-        if self._due_full():
+        if self._searching():
+            half = [v for v in range(V) if (self._k + v) % 2 == 0]
+            plan = (False, half, [], [v in half for v in range(V)])
+        elif self._due_full():
             plan = (True, [], [], [True] * V)
         else:
             full = [v for v in range(V) if (self._k + v) % self.full_every == 0] if self.staggered else []
@@ -115,7 +127,10 @@ class GuidedStage:
             self.full_passes += 1
             return dets
         self._since_full += 1
-        self.window_passes += 1
+        if self._heads:
+            self.window_passes += 1
+        else:
+            self.search_passes += 1
         self.views_skipped += read.count(False)
         out = self._windows(images, full, jobs)
         for v, r in enumerate(read):      # a view not read keeps its beans, not its graspers
@@ -147,7 +162,7 @@ class GuidedStage:
                         seen[t] += bool(close.any())
                         near |= close
                 new = [d.keypoints[WRIST] for d, n in zip(whole[v], near) if d.cls == GRASPER and not n]
-                if new:
+                if new and self._heads:   # searching, everything is new: the reconstruction finds it
                     self._unexplained[v] = (self._k, np.array(new, float))
             if self._came_in():
                 self._force_full = True
