@@ -148,6 +148,7 @@ class GuidedStage:
         out: list[list[Detection]] = [[] if im is None else list(self._beans[v]) for v, im in enumerate(images)]
         seen = [0] * len(self._heads)
         if full:
+            added = False          # only new unexplained graspers can change what _came_in finds
             whole = self.detector.detect([im if v in full else None for v, im in enumerate(images)])
             for v in full:
                 if images[v] is None:
@@ -164,7 +165,8 @@ class GuidedStage:
                 new = [d.keypoints[WRIST] for d, n in zip(whole[v], near) if d.cls == GRASPER and not n]
                 if new and self._heads:   # searching, everything is new: the reconstruction finds it
                     self._unexplained[v] = (self._k, np.array(new, float))
-            if self._came_in():
+                    added = True
+            if added and self._came_in():
                 self._force_full = True
         for (t, v, cx, cy), (x0, y0, dets) in zip(jobs, found):
             fh, fw = images[v].shape[:2]

@@ -184,7 +184,7 @@ class Pipeline:
         snap = self.stats.snapshot(self.cfg.box, getattr(self.detector, "provider", ""))
         passes = {name: getattr(self.detector, attr) for name, attr in
                   (("full", "full_passes"), ("windows", "window_passes"), ("search", "search_passes"),
-                                                     ("views_skipped", "views_skipped")) if hasattr(self.detector, attr)}
+                   ("views_skipped", "views_skipped")) if hasattr(self.detector, attr)}
         return StatsMessage(**snap, detector_passes=passes)
 
     # -- the loop ----------------------------------------------------------------
