@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .jaws import fit_jaws
 from .rig import Rig
 from .triangulate import dlt, orient_shaft, project, shaft_direction, triangulate_robust
 
@@ -95,8 +96,11 @@ def through_port(wrist: np.ndarray, u: np.ndarray, ports: np.ndarray,
 class Reconstructor:
     def __init__(self, rig: Rig, reject_threshold_px: float = 8.0, min_views: int = 2,
                  association_threshold_px: float = 15.0, kpt_conf_threshold: float = 0.3,
-                 ports=(), port_max_deg: float = 30.0):
+                 ports=(), port_max_deg: float = 30.0, jaw_length_mm: float = 0.0,
+                 max_opening_deg: float = 90.0):
         self.rig = rig
+        self.jaw_length_mm = jaw_length_mm      # > 0: fit the jaw model (jaws.py), else DLT per tip
+        self.max_opening_deg = max_opening_deg
         self.ports = np.asarray(ports, float).reshape(-1, 3)
         self.port_max_deg = port_max_deg
         self.P = rig.P
@@ -112,7 +116,8 @@ class Reconstructor:
         """From an ApplianceConfig (its reconstruct section and the detector's keypoint threshold)."""
         r = cfg.reconstruct
         return cls(rig, r.reject_threshold_px, r.min_views, r.association_threshold_px,
-                   cfg.detector.kpt_conf_threshold, r.ports, r.port_max_deg)
+                   cfg.detector.kpt_conf_threshold, r.ports, r.port_max_deg, r.jaw_length_mm,
+                   r.max_opening_deg)
 
     # ---------------------------------------------------------------- association
     def associate(self, detections: list[list], cls: int,
@@ -287,12 +292,27 @@ class Reconstructor:
             rw, ra = rays[:, 0], rays[:, 1]
             u = oriented(shaft_direction(rw, ra, np.array([min(w[v, WRIST], w[v, SHAFT]) for v in sv])), X)
         u, port = through_port(X[WRIST], u, self.ports, self.port_max_deg)
-        ang = np.nan
-        if np.isfinite(X[[JAW_A, JAW_B, WRIST]]).all():
+        used = tri.used.copy()
+        fit = None
+        if self.jaw_length_mm > 0:
+            fit = fit_jaws(self.P, und[:, :2], w[:, 0], X[WRIST], u, self.jaw_length_mm,
+                           self.max_opening_deg, 3 * self.reject_px)
+        if fit is not None:
+            X = X.copy()
+            X[:2] = fit.tips_mm
+            uv[fit.swap, :2] = uv[fit.swap][:, [1, 0]]
+            err = np.linalg.norm(self.rig.project(X) - uv, axis=-1)
+            used[:, :2] = np.isfinite(err[:, :2]) & (err[:, :2] <= self.reject_px) & (w[:, :2] > 0)
+            ok = used & np.isfinite(err)
+            bpe[:2] = [err[ok[:, k], k].mean() if ok[:, k].any() else np.nan for k in range(2)]
+            ang = fit.opening_deg
+        elif np.isfinite(X[[JAW_A, JAW_B, WRIST]]).all():
             da, db = X[JAW_A] - X[WRIST], X[JAW_B] - X[WRIST]
             c = da @ db / (np.linalg.norm(da) * np.linalg.norm(db))
             ang = float(np.degrees(np.arccos(np.clip(c, -1, 1))))
-        return ToolEstimate(X, tri.used.T.copy(), bpe, u, ang, uv, port_mm=port)
+        else:
+            ang = np.nan
+        return ToolEstimate(X, used.T.copy(), bpe, u, ang, uv, port_mm=port)
 
     def _tools(self, groups: list[dict[int, object]]) -> list[ToolEstimate]:
         """One estimate per group; then groups whose wrists land within ``tool_merge_mm`` are one

@@ -82,6 +82,11 @@ class Reconstruct(Strict):
     # 30 deg: eq. 1-2 is 10 deg off for 1 frame in 10 here; two ports of a box are >= 50 deg apart.
     ports: list[tuple[float, float, float]] = []
     port_max_deg: float = Field(30.0, gt=0, le=90)
+    # The grasper's jaw length, wrist pivot to tip, in mm (the simulated tool's: 16). With it
+    # the two tips are fitted as one rigid, symmetric jaw pair about the shaft axis (roll and
+    # opening, appliance/jaws.py) instead of triangulated one by one; 0: triangulate each tip.
+    jaw_length_mm: float = Field(0.0, ge=0, le=100)
+    max_opening_deg: float = Field(90.0, gt=0, le=180)
 
 
 class Viewpoint(Strict):
