@@ -28,7 +28,7 @@ bench: setup
 clean:
 	rm -rf .venv .venv-train .pytest_cache
 
-# The shipped model, reproducibly (about 6.3 h on this 2-core machine; see models/README.md).
+# The shipped models, reproducibly (about 6.7 h on this 2-core machine; see models/README.md).
 # Stages 1-2 trained on whole-tool boxes; stages 3-5 on head boxes plus native-resolution
 # windows around the heads (what the refine pass and the guided windows see); stage 5 with
 # jaw A the tip left of the shaft axis (synth, relabel and crops now write that order, so on
@@ -50,3 +50,4 @@ model: train-env
 	    --init runs/train-m6/train/weights/last.pt
 	.venv-train/bin/appliance train --data runs/dataset-h2 --run runs/train-m8 --hours 1.8 \
 	    --init runs/train-m7/train/weights/last.pt --lr0 0.005 --export models/easyvis-pose.onnx
+	.venv-train/bin/appliance train-head --data runs/dataset-h2 --out models/easyvis-head.onnx --minutes 25

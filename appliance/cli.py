@@ -82,13 +82,31 @@ def cmd_dataset_order_jaws(args) -> int:
     return 0
 
 
-def cmd_train(args) -> int:
+def _training_venv(module: str) -> None:
+    """Re-run this command in .venv-train (the [train] extra) if ``module`` is not here."""
     import importlib.util
 
-    if importlib.util.find_spec("ultralytics") is None:  # hand over to the training venv
+    if importlib.util.find_spec(module) is None:
         train_bin = Path(__file__).resolve().parents[1] / ".venv-train" / "bin" / "appliance"
         if train_bin.exists() and Path(sys.executable).resolve() != train_bin.parent / "python":
             os.execv(str(train_bin), [str(train_bin), *sys.argv[1:]])
+        raise ApplianceError(f"`appliance {sys.argv[1] if len(sys.argv) > 1 else 'train'}` needs the training "
+                             "extra: make train-env (or pip install '.[train]')")
+
+
+def cmd_train_head(args) -> int:
+    _training_venv("torch")
+    from .train_head import train
+
+    r = train(Path(args.data), Path(args.out), minutes=args.minutes, seed=args.seed, jitter=args.jitter,
+              width=args.width, log=lambda m: print(m, flush=True))
+    print(f"exported {r['model']} sha256 {r['sha256']}: {r['val_split']} wrist {r['final']['wrist_px']:.2f} px, "
+          f"jaw {r['final']['jaw_px']:.2f} px (report {Path(args.out).with_suffix('.json')})")
+    return 0
+
+
+def cmd_train(args) -> int:
+    _training_venv("ultralytics")
     from .train import export, sha256, train
 
     best = train(Path(args.data), Path(args.run), hours=args.hours, epochs=args.epochs,
@@ -170,6 +188,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--lr0", type=float, default=None, help="initial learning rate (fine-tuning)")
     t.add_argument("--kpt-channels", type=int, default=0,
                    help="width of the keypoint branch of the head (0: Ultralytics' own, 12 at scale t)")
+
+    th = add("train-head", cmd_train_head, "train the grasper head model (head.py; the [train] extra) and export ONNX")
+    th.add_argument("--data", default="runs/dataset")
+    th.add_argument("--out", default="models/easyvis-head.onnx")
+    th.add_argument("--minutes", type=float, default=25.0, help="wall-clock training budget")
+    th.add_argument("--seed", type=int, default=0)
+    th.add_argument("--jitter", type=int, default=3, help="crops per labelled grasper, each placed with the detector's error")
+    th.add_argument("--width", type=int, default=8, help="channels of the first layer (x2, x4, x6 deeper)")
 
     from . import cli_more
 

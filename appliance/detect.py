@@ -41,6 +41,7 @@ import cv2
 import numpy as np
 
 from .errors import ModelError
+from .head import HeadModel
 from .onnx_model import make_session, read_model_info
 from .windows import merge_refined
 
@@ -136,8 +137,13 @@ class Detector:
                  names: Sequence[str] | None = CLASSES, spin: bool = False, blank_range: int = 8,
                  refine: bool = False, refine_min_score: float | None = None,
                  refine_max_per_view: int = 4, window_hw: tuple[int, int] | None = None,
-                 max_batch: int = 0) -> None:
+                 max_batch: int = 0, head_model: str | Path | None = None,
+                 head_kpt_conf: float = 0.3) -> None:
         self.path = Path(model)
+        # the grasper head model (head.py): wrist and jaw tips again from a turned native crop
+        self.head = HeadModel(head_model, list(providers), int(threads)) if head_model else None
+        self.head_kpt_conf = float(head_kpt_conf)
+        self.head_refined = 0
         self.max_batch = int(max_batch)  # 0: all views in one call
         self.conf_threshold = float(conf_threshold)
         self.iou_threshold = float(iou_threshold)
@@ -196,6 +202,8 @@ class Detector:
         return cls(resolve(cfg.model), providers=list(cfg.providers), conf_threshold=cfg.conf_threshold,
                    iou_threshold=cfg.iou_threshold, threads=cfg.threads, refine=cfg.refine,
                    window_hw=tuple(cfg.window) if cfg.window else None, max_batch=cfg.max_batch,
+                   head_model=resolve(cfg.head_model) if cfg.head_model else None,
+                   head_kpt_conf=cfg.kpt_conf_threshold,
                    **({"input_hw": tuple(cfg.input)} if cfg.input else {}), **kwargs)
 
     def __repr__(self) -> str:
@@ -276,6 +284,8 @@ class Detector:
             out[v] = self._decode(raw[slot], boxes[slot])
         if self.refine:
             self._refine(images, out)
+        if self.head is not None:
+            self.head_refined += self.head.refine(images, out, self.head_kpt_conf)
         return out
 
     def _refine(self, images: Sequence[np.ndarray | None], out: list[list[Detection]]) -> None:
@@ -334,6 +344,10 @@ class Detector:
         ident = Letterbox((wh, ww), wh, ww, 0, 0)
         for slot, (i, _, x0, y0) in enumerate(slots):
             result[i] = (x0, y0, self._decode(raw[slot], ident))
+        if self.head is not None:
+            self.head_refined += self.head.refine([images[centres[i][0]] for i, *_ in slots],
+                                                  [result[i][2] for i, *_ in slots], self.head_kpt_conf,
+                                                  offsets=[(x0, y0) for _, _, x0, y0 in slots])
         return result
 
     def _infer(self, n: int, source: np.ndarray | None = None, key: str = "frames") -> np.ndarray:

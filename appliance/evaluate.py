@@ -361,9 +361,12 @@ def cmd_eval_detector(args) -> int:
     cfg = load_config(getattr(args, "config", None))
     model = Path(args.model) if args.model else cfg.resolve(cfg.detector.model)
     refine = cfg.detector.refine if args.refine is None else args.refine
+    head = cfg.detector.head_model if args.head_model is None else args.head_model
     det = Detector(model, providers=cfg.detector.providers, conf_threshold=args.min_conf,
                    iou_threshold=cfg.detector.iou_threshold, threads=cfg.detector.threads,
-                   refine=refine, refine_min_score=cfg.detector.conf_threshold)
+                   refine=refine, refine_min_score=cfg.detector.conf_threshold,
+                   head_model=cfg.resolve(head) if head else None,
+                   head_kpt_conf=cfg.detector.kpt_conf_threshold)
     sigmas = args.oks_sigmas or cfg.detector.oks_sigmas
     if isinstance(sigmas, dict):  # per class name -> (nc, K)
         sigmas = [sigmas[det.names[c]] for c in sorted(det.names)]
@@ -373,6 +376,7 @@ def cmd_eval_detector(args) -> int:
                       symmetric_jaws=not args.ordered_jaws)
     result["provider"] = det.provider
     result["refine"] = det.refine
+    result["head_model"] = str(det.head.path) if det.head else None
     import hashlib
 
     result["model_sha256"] = hashlib.sha256(model.read_bytes()).hexdigest()
@@ -412,6 +416,8 @@ def register(sub) -> None:
                         "0.364 x4 reproduces Ultralytics' val OKS for 4 keypoints (sigma 1/K, area 0.53 WH)")
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=None,
                    help="the second pass on native-resolution windows (default: detector.refine)")
+    p.add_argument("--head-model", default=None,
+                   help="the grasper head model ONNX, or \"\" for none (default: detector.head_model)")
     p.add_argument("--ordered-jaws", action="store_true",
                    help="score jaw tips in the model's slot order (as Ultralytics val does)")
     p.set_defaults(func=cmd_eval_detector)

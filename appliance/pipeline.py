@@ -185,6 +185,9 @@ class Pipeline:
         passes = {name: getattr(self.detector, attr) for name, attr in
                   (("full", "full_passes"), ("windows", "window_passes"), ("search", "search_passes"),
                    ("views_skipped", "views_skipped")) if hasattr(self.detector, attr)}
+        model = getattr(self.detector, "detector", None)
+        if getattr(model, "head", None) is not None:       # graspers the head model re-read
+            passes["head_refined"] = model.head_refined
         return StatsMessage(**snap, detector_passes=passes)
 
     # -- the loop ----------------------------------------------------------------

@@ -6,7 +6,7 @@ the detect stage's time, side by side in one run.
 Modes: full passes (with and without the refine pass), tracker-guided (a full pass
 every N frame sets, windows between; appliance/guided.py) with two window sizes,
 staggered full passes, and another full-pass input. The reconstruction is the
-config's (its trocar ports too). Per mode: full and window passes run, tracked tools
+config's (its trocar ports and jaw model too), and so is the head model. Per mode: full and window passes run, tracked tools
 per frame set (the clip has one), median 3D error of the jaw tips and wrist (mm) and
 of the shaft direction (degrees), the correlation of the measured jaw opening with the true
 one (r), detect time median and p90 (ms). The config's views, 640x480.
@@ -84,7 +84,8 @@ def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
     in_view = [int(((c.visibility[:, :, 2] == 2).sum(axis=0) >= 2).sum()) for c in clip.truths[:frames]]
     out = []
     for name, every, window, refine, inp, *more in MODES:
-        det = Detector(model, window_hw=window, refine=refine, **({"input_hw": inp} if inp else {}))
+        det = Detector(model, window_hw=window, refine=refine, **({"input_hw": inp} if inp else {}),
+                       head_model=cfg.resolve(cfg.detector.head_model) if cfg.detector.head_model else None)
         # a negative full_every: staggered full passes (guided.py)
         stage = (GuidedStage(det, rig, abs(every), staggered=every < 0, max_windows=more[0] if more else 0)
                  if abs(every) > 1 else ModelStage(det))

@@ -22,6 +22,9 @@ class Detector(Strict):
     max_batch: int = Field(0, ge=0, le=64)
     # second pass on a native-resolution window around each grasper (detect.py)
     refine: bool = True
+    # the grasper head model (head.py): each grasper's wrist and jaw tips again, from a 96x96
+    # native-resolution crop turned along its shaft; empty: the pose model's keypoints as they are
+    head_model: str = ""
     # network input [H, W] of the full pass (multiples of 32; empty: the frame letterboxed into
     # the model's export size, 256x320 for 640x480). Smaller is faster and loses small objects.
     input: list[int] = []

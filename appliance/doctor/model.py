@@ -37,8 +37,10 @@ def _model(cfg: ApplianceConfig, clip, cap: Capture | None):
         want = cfg.detector.providers[0]
         info = det.info
         detail = (f"{det.path.name}: {info.nc} classes ({', '.join(info.names[i] for i in sorted(info.names))}), "
-                  f"{det.nk} keypoints, input {det.input_hw[0]}x{det.input_hw[1]}, {det.provider}")
-        data = {"path": str(det.path), "provider": det.provider, "input_hw": list(det.input_hw)}
+                  f"{det.nk} keypoints, input {det.input_hw[0]}x{det.input_hw[1]}, {det.provider}"
+                  + (f"; head model {det.head.path.name}" if det.head else ""))
+        data = {"path": str(det.path), "provider": det.provider, "input_hw": list(det.input_hw),
+                "head_model": str(det.head.path) if det.head else None}
         if det.provider != want:
             model = Check("model", WARN, detail + f" (configured {want})",
                           f"install the runtime for {want} (onnxruntime-gpu, CUDA / TensorRT) or list "

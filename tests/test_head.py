@@ -1,0 +1,91 @@
+"""The grasper head model (appliance/head.py): crop geometry, bad files, and the shipped
+model against the simulator's truth."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from appliance.errors import ModelError
+from appliance.head import CROP, HeadModel, crop_transform, cut, head_axis, to_crop, to_image
+
+REPO = Path(__file__).resolve().parents[1]
+HEAD = REPO / "models" / "easyvis-head.onnx"
+POSE = REPO / "models" / "easyvis-pose.onnx"
+
+
+def test_crop_turns_the_shaft_down_and_keeps_left_left():
+    wrist, axis = np.array([300.0, 200.0]), np.array([0.6, -0.8])   # the jaws point up-right
+    M = crop_transform(wrist, axis)
+    assert np.linalg.det(M[:, :2]) == pytest.approx(1.0)             # a rotation, no mirror
+    assert to_crop(M, wrist) == pytest.approx([CROP / 2, CROP / 2 - 24.0])
+    ahead = to_crop(M, wrist + 10 * axis) - to_crop(M, wrist)
+    assert ahead == pytest.approx([0.0, 10.0])                       # along the shaft = down
+    # dataset.order_jaws: jaw A has the larger cross(axis, tip - wrist); it must land left
+    left = wrist + 10 * axis + 5 * np.array([axis[1], -axis[0]]) * -1
+    cross = axis[0] * (left - wrist)[1] - axis[1] * (left - wrist)[0]
+    assert cross > 0 and to_crop(M, left)[0] < CROP / 2
+    p = np.array([[10.0, 20.0], [500.0, 400.0]])
+    assert to_image(M, to_crop(M, p)) == pytest.approx(p)
+
+
+def test_cut_samples_the_image_where_the_transform_says():
+    im = np.zeros((480, 640, 3), np.uint8)
+    im[190:211, 290:311] = 255                                   # a white square at (300, 200)
+    M = crop_transform(np.array([300.0, 176.0]), np.array([0.0, 1.0]))   # 24 px above it
+    c = cut(im, M)
+    assert c.shape == (CROP, CROP, 3)
+    ys, xs = np.nonzero(c[..., 0] > 128)
+    assert abs(xs.mean() - CROP / 2 + 0.5) < 1.0 and abs(ys.mean() - CROP / 2 + 0.5) < 1.0
+
+
+def test_head_axis_from_the_shaft_point_or_the_jaws():
+    kp = np.array([[100.0, 50], [110, 50], [105, 30], [105, 0]])
+    assert head_axis(kp, np.ones(4), 0.3) == pytest.approx([0, 1])
+    assert head_axis(kp, np.array([1, 1, 1, 0.1]), 0.3) == pytest.approx([0, 1])
+    assert head_axis(kp, np.array([1, 1, 0.1, 1]), 0.3) is None
+    assert head_axis(kp, np.array([0.1, 1, 1, 0.1]), 0.3) is None
+
+
+def test_bad_head_model_files_say_what_is_wrong(tmp_path):
+    with pytest.raises(ModelError, match="no such head model file.*train-head"):
+        HeadModel(tmp_path / "missing.onnx")
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"not onnx")
+    with pytest.raises(ModelError, match="not a readable ONNX head model"):
+        HeadModel(bad)
+    with pytest.raises(ModelError, match=r"a head model takes \(N, 3, 96, 96\)"):
+        HeadModel(POSE)          # the pose model is a valid ONNX file of the wrong kind
+
+
+@pytest.mark.skipif(not HEAD.is_file(), reason="models/easyvis-head.onnx not built")
+def test_head_model_brings_keypoints_nearer_the_truth(sim5):
+    """Full passes of the pose model on rendered views, with and without the head model: the
+    wrist and jaw tips of matched graspers against the simulator's truth (px)."""
+    from appliance.detect import Detector
+    from appliance.sim.motion import BeanDrop
+
+    plain = Detector(POSE, input_hw=(224, 288))
+    headed = Detector(POSE, input_hw=(224, 288), head_model=HEAD)
+    clip = BeanDrop(seed=3)
+    err = {"plain": [], "head": []}
+    for t in np.linspace(1.0, 6.0, 6):
+        fs = sim5.render(clip.scene(t))
+        for name, det in (("plain", plain), ("head", headed)):
+            out = det.detect(fs.images)
+            for v, dets in enumerate(out):
+                if fs.truth.visibility[v, 0, 2] != 2:
+                    continue
+                gt = fs.truth.keypoints_2d[v, 0]
+                tools = [d for d in dets if d.cls == 0]
+                if not tools:
+                    continue
+                d = min(tools, key=lambda d: np.linalg.norm(d.keypoints[2] - gt[2]))
+                if np.linalg.norm(d.keypoints[2] - gt[2]) > 30:
+                    continue
+                k = d.keypoints
+                jaw = min(np.linalg.norm(k[:2] - gt[:2], axis=1).mean(), np.linalg.norm(k[[1, 0]] - gt[:2], axis=1).mean())
+                err[name].append((np.linalg.norm(k[2] - gt[2]), jaw))
+    assert headed.head_refined >= len(err["head"]) >= 10
+    plain_e, head_e = np.median(err["plain"], axis=0), np.median(err["head"], axis=0)
+    assert head_e[0] < 0.7 * plain_e[0]      # wrist
+    assert head_e[1] < 0.6 * plain_e[1]      # jaw tips
