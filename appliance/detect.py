@@ -260,8 +260,10 @@ class Detector:
         return lb
 
     # -- inference ---------------------------------------------------------------------------
-    def detect(self, images: Sequence[np.ndarray | None]) -> list[list[Detection]]:
-        """Detections for V views in one inference call. images: V frames or None -> V lists."""
+    def detect(self, images: Sequence[np.ndarray | None], heads: bool = True) -> list[list[Detection]]:
+        """Detections for V views in one inference call. images: V frames or None -> V lists.
+        ``heads``: the head model's wrist and jaw tips (if there is one); a caller that has more
+        passes to add (guided.py) says False and calls ``refine_heads`` once on the lot."""
         out: list[list[Detection]] = [[] for _ in images]
         present: list[int] = []
         for v, im in enumerate(images):
@@ -284,9 +286,15 @@ class Detector:
             out[v] = self._decode(raw[slot], boxes[slot])
         if self.refine:
             self._refine(images, out)
-        if self.head is not None:
-            self.head_refined += self.head.refine(images, out, self.head_kpt_conf)
+        if heads:
+            self.refine_heads(images, out)
         return out
+
+    def refine_heads(self, images: Sequence[np.ndarray | None], detections: list[list[Detection]]) -> None:
+        """The head model's wrist and jaw tips for every grasper of ``detections`` (per view,
+        image px), in one call; nothing without a head model."""
+        if self.head is not None:
+            self.head_refined += self.head.refine(images, detections, self.head_kpt_conf)
 
     def _refine(self, images: Sequence[np.ndarray | None], out: list[list[Detection]]) -> None:
         """Second pass: each confident grasper again in a native-resolution window around its box."""
@@ -312,7 +320,8 @@ class Detector:
                 out[v] = [d for d in out[v] if d.cls != 0 or id(d) in kept]
 
     def detect_windows(self, images: Sequence[np.ndarray | None],
-                       centres: Sequence[tuple[int, float, float]]) -> list[tuple[int, int, list[Detection]]]:
+                       centres: Sequence[tuple[int, float, float]],
+                       heads: bool = True) -> list[tuple[int, int, list[Detection]]]:
         """Detections in native-resolution windows of ``window_hw``, all in one inference call.
 
         centres: (view, x, y) per window, placed there and shifted to lie inside the frame.
@@ -344,7 +353,7 @@ class Detector:
         ident = Letterbox((wh, ww), wh, ww, 0, 0)
         for slot, (i, _, x0, y0) in enumerate(slots):
             result[i] = (x0, y0, self._decode(raw[slot], ident))
-        if self.head is not None:
+        if heads and self.head is not None:
             self.head_refined += self.head.refine([images[centres[i][0]] for i, *_ in slots],
                                                   [result[i][2] for i, *_ in slots], self.head_kpt_conf,
                                                   offsets=[(x0, y0) for _, _, x0, y0 in slots])

@@ -136,6 +136,8 @@ class GuidedStage:
         for v, r in enumerate(read):      # a view not read keeps its beans, not its graspers
             if not r:
                 out[v] = list(self._beans[v])
+        if hasattr(self.detector, "refine_heads"):   # the graspers kept, in one head-model call
+            self.detector.refine_heads(images, out)
         return out
 
     def _windows(self, images, full: list[int], windows: list[tuple[int, int]]) -> list[list[Detection]]:
@@ -143,13 +145,13 @@ class GuidedStage:
         of ``full``."""
         jobs = [(t, v, float(self._heads[t][v, 0]), float(self._heads[t][v, 1]))
                 for t, v in windows if images[v] is not None]
-        found = self.detector.detect_windows(images, [(v, x, y) for _, v, x, y in jobs])
+        found = self.detector.detect_windows(images, [(v, x, y) for _, v, x, y in jobs], heads=False)
         wh, ww = self.detector.window_hw
         out: list[list[Detection]] = [[] if im is None else list(self._beans[v]) for v, im in enumerate(images)]
         seen = [0] * len(self._heads)
         if full:
             added = False          # only new unexplained graspers can change what _came_in finds
-            whole = self.detector.detect([im if v in full else None for v, im in enumerate(images)])
+            whole = self.detector.detect([im if v in full else None for v, im in enumerate(images)], heads=False)
             for v in full:
                 if images[v] is None:
                     continue

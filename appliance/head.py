@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from .errors import ModelError
+from .onnx_model import make_session
 
 CROP = 96          # crop side, px at native resolution
 AHEAD_PX = 24.0    # the crop centre lies this far from the wrist towards the jaws
@@ -74,21 +75,15 @@ class HeadModel:
     tips in place. Input (N, 3, 96, 96) RGB in [0, 1]; output (N, 3, 2) crop px."""
 
     def __init__(self, path: str | Path, providers: list[str] | None = None, threads: int = 0):
-        import onnxruntime as ort
-
         self.path = Path(path)
         if not self.path.is_file():
             raise ModelError(f"{self.path}: no such head model file; run `appliance train-head` "
                              "or set detector.head_model to \"\" to go without it")
-        opts = ort.SessionOptions()
-        if threads:
-            opts.intra_op_num_threads = threads
-        providers = [p for p in providers or [] if p in ort.get_available_providers()] or ["CPUExecutionProvider"]
-        try:
-            self.session = ort.InferenceSession(str(self.path), opts, providers=providers)
-        except Exception as exc:
-            raise ModelError(f"{self.path}: not a readable ONNX head model ({exc})") from exc
+        # the pose model's session options: idle pool threads that spin would take its cores
+        # (+5 ms a 5-view frame set here, for 2.5 ms of head model)
+        self.session = make_session(self.path, providers or ["CPUExecutionProvider"], threads or 2, spin=False)
         inp, out = self.session.get_inputs()[0], self.session.get_outputs()[0]
+
         def fits(shape, want):      # a symbolic dimension (a string) fits any size
             return len(shape) == len(want) + 1 and all(not isinstance(a, int) or a == b for a, b in zip(shape[1:], want))
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .jaws import fit_jaws
+from .jaws import fit_jaws, start
 from .rig import Rig
 from .triangulate import dlt, orient_shaft, project, shaft_direction, triangulate_robust
 
@@ -295,8 +295,9 @@ class Reconstructor:
         used = tri.used.copy()
         fit = None
         if self.jaw_length_mm > 0:
+            init = start(X[WRIST], u, X[:2]) if np.isfinite(u).all() else None
             fit = fit_jaws(self.P, und[:, :2], w[:, 0], X[WRIST], u, self.jaw_length_mm,
-                           self.max_opening_deg, 3 * self.reject_px)
+                           self.max_opening_deg, 3 * self.reject_px, init)
         if fit is not None:
             X = X.copy()
             X[:2] = fit.tips_mm

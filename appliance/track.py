@@ -18,7 +18,7 @@ from .reconstruct import BeanEstimate, Reconstruction, ToolEstimate
 class OneEuro:
     """One-Euro filter over arrays of any shape; NaN entries pass through unfiltered."""
 
-    def __init__(self, min_cutoff_hz: float = 3.0, beta: float = 0.05, d_cutoff_hz: float = 1.0):
+    def __init__(self, min_cutoff_hz: float = 10.0, beta: float = 1.0, d_cutoff_hz: float = 1.0):
         self.min_cutoff, self.beta, self.d_cutoff = min_cutoff_hz, beta, d_cutoff_hz
         self.x = self.dx = None
         self.t = None
@@ -56,7 +56,7 @@ class _Track:
 
 
 class Tracker:
-    def __init__(self, smoothing: bool = True, min_cutoff_hz: float = 3.0, beta: float = 0.05,
+    def __init__(self, smoothing: bool = True, min_cutoff_hz: float = 10.0, beta: float = 1.0,
                  hold_ms: float = 300.0, tool_gate_mm: float = 40.0, bean_gate_mm: float = 12.0):
         self.smoothing = smoothing
         self.params = (min_cutoff_hz, beta)

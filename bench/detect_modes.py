@@ -55,6 +55,14 @@ MODES = [
     ("staggered 4 160x224 input 224x288 max 6 windows", -4, (160, 224), False, (224, 288), 6),
     ("staggered 4 160x224 input 224x288 max 8 windows", -4, (160, 224), False, (224, 288), 8),
     ("staggered 6 160x224 input 224x288 max 6 windows", -6, (160, 224), False, (224, 288), 6),
+    # with the head model the pose model need only find the head: smaller inputs
+    ("staggered 4 128x192 input 224x288", -4, (128, 192), False, (224, 288)),
+    ("staggered 4 160x224 input 192x256", -4, (160, 224), False, (192, 256)),
+    ("staggered 4 128x192 input 192x256", -4, (128, 192), False, (192, 256)),
+    ("staggered 6 128x192 input 224x288", -6, (128, 192), False, (224, 288)),
+    ("staggered 4 128x192 input 224x288 max 6 windows", -4, (128, 192), False, (224, 288), 6),
+    ("staggered 4 128x192 input 192x256 max 6 windows", -4, (128, 192), False, (192, 256), 6),
+    ("staggered 4 160x224 input 192x256 max 6 windows", -4, (160, 224), False, (192, 256), 6),
 ]
 
 
@@ -89,7 +97,7 @@ def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
         # a negative full_every: staggered full passes (guided.py)
         stage = (GuidedStage(det, rig, abs(every), staggered=every < 0, max_windows=more[0] if more else 0)
                  if abs(every) > 1 else ModelStage(det))
-        rec, tracker = Reconstructor.from_config(rig, cfg), Tracker()  # the shipped config's ports too
+        rec, tracker = Reconstructor.from_config(rig, cfg), Tracker.from_config(cfg)  # the config's ports, smoothing
         err, ms, tools = {"jaw_mm": [], "wrist_mm": [], "shaft_deg": []}, [], []
         angles = []     # (measured, true) jaw opening, degrees
         for i in range(frames):

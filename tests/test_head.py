@@ -51,7 +51,7 @@ def test_bad_head_model_files_say_what_is_wrong(tmp_path):
         HeadModel(tmp_path / "missing.onnx")
     bad = tmp_path / "bad.onnx"
     bad.write_bytes(b"not onnx")
-    with pytest.raises(ModelError, match="not a readable ONNX head model"):
+    with pytest.raises(ModelError, match="bad.onnx: not a readable ONNX model"):
         HeadModel(bad)
     with pytest.raises(ModelError, match=r"a head model takes \(N, 3, 96, 96\)"):
         HeadModel(POSE)          # the pose model is a valid ONNX file of the wrong kind

@@ -75,8 +75,12 @@ class Reconstruct(Strict):
     min_views: int = Field(2, ge=2)
     association_threshold_px: float = Field(15.0, gt=0)
     smoothing: bool = True
-    one_euro_min_cutoff_hz: float = Field(3.0, gt=0)
-    one_euro_beta: float = Field(0.05, ge=0)
+    # One-Euro filter on the 3D keypoints (track.py): still tools steady, moving ones followed. With
+    # the head model's keypoints its lag costs more than its smoothing saves at 3 Hz / 0.05:
+    # bench/detect_modes.py --frames 300, 5 views, wrist / jaws median: 3 Hz, 0.05: 1.34 / 1.91 mm;
+    # 10, 0.1: 0.86 / 1.29; 5, 0.5: 0.72 / 1.12; 10, 1.0: 0.61 / 1.15; off: 0.64 / 1.01 mm.
+    one_euro_min_cutoff_hz: float = Field(10.0, gt=0)
+    one_euro_beta: float = Field(1.0, ge=0)
     hold_ms: float = Field(300.0, ge=0)
     # The box's trocar ports [x, y, z] in mm, rig frame. A grasper pivots in its port, so the
     # shaft direction is wrist minus port: a ~170 mm baseline instead of eq. 1-2's 30 mm from the
