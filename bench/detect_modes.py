@@ -63,6 +63,9 @@ MODES = [
     ("staggered 4 128x192 input 224x288 max 6 windows", -4, (128, 192), False, (224, 288), 6),
     ("staggered 4 128x192 input 192x256 max 6 windows", -4, (128, 192), False, (192, 256), 6),
     ("staggered 4 160x224 input 192x256 max 6 windows", -4, (160, 224), False, (192, 256), 6),
+    ("staggered 4 160x224 input 192x256 max 2 windows", -4, (160, 224), False, (192, 256), 2),
+    ("staggered 4 160x224 input 192x256 max 3 windows", -4, (160, 224), False, (192, 256), 3),
+    ("staggered 4 160x224 input 192x256 max 4 windows", -4, (160, 224), False, (192, 256), 4),
 ]
 
 
