@@ -120,9 +120,10 @@ def _score(rig, views, tools, beans, threshold_px, ports=(), port_max_deg=30.0):
     return out
 
 
-def _daemon_detection(cfg, clip, rig):
+def _daemon_detection(cfg, clip, rig, views=None):
     """Frame set i -> detections, as the daemon makes them: the configured stage (full passes,
-    or tracker-guided windows placed from the tracked reconstruction on the rig it believes)."""
+    or tracker-guided windows placed from the tracked reconstruction on the rig it believes).
+    ``views``: the clip's views this daemon has (its rig is ``rig`` of those views)."""
     import cv2
 
     from .runtime import build_detector
@@ -133,10 +134,12 @@ def _daemon_detection(cfg, clip, rig):
     rec = Reconstructor.from_config(rig, cfg)
     tracker = Tracker.from_config(cfg)
 
+    views = list(range(len(clip.jpegs[0]))) if views is None else list(views)
+
     class Frames:
         def __init__(self, i):
-            self.images = lambda: [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR)
-                                   for j in clip.jpegs[i]]
+            self.images = lambda: [cv2.imdecode(np.frombuffer(clip.jpegs[i][v], np.uint8), cv2.IMREAD_COLOR)
+                                   for v in views]
 
     def detect(i):
         dets = stage.detect_frameset(Frames(i))
@@ -219,7 +222,12 @@ def evaluate(config: str | None, frames: int, detector: str, noise_px: float, pe
                           if any(r[key] is not None for r in rows) else None) for key in rows[0]}
         table[k]["combinations"] = len(rows)
     one_array = _score(rig, tuple(range(5)), tools, beans, threshold_px, *ports)
-    published = {"one_array_5_views": _published(cfg, rig, clip, seen, range(5)),
+    seen5 = seen
+    if detector != "oracle":   # a daemon with one array: its detection stage plans for 5 views
+        sub = rig.subset(rig.names[:5])
+        detect5 = _daemon_detection(cfg, clip, sub, range(5))
+        seen5 = {i: detect5(i) + [[] for _ in range(V - 5)] for i in range(len(clip.truths))}
+    published = {"one_array_5_views": _published(cfg, rig, clip, seen5, range(5)),
                  "all_views": _published(cfg, rig, clip, seen, range(V))}
     return {"detector": detector if detector != "oracle" else f"oracle (noise {noise_px} px)",
             "perturbation": {"rot_deg": perturb_deg, "trans_mm": perturb_mm}, "threshold_px": threshold_px,
