@@ -60,7 +60,7 @@ def _stock(model: Path, ims, input_hw, conf: float, iou: float):
 def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int = 2, warmup: int = 10,
           conf: float = 0.35, iou: float = 0.6, stock: bool = True, ablation: bool = False,
           block: int = 30, window_hw: tuple[int, int] | None = None, full_every: int = 1,
-          refine: bool = False) -> dict:
+          refine: bool = False, head_model: Path | None = None) -> dict:
     """Median and p99 per frame set for ours (with a stage breakdown) and, if available, the stock predictor.
 
     Also ours with the refine pass, and the window pass of tracker-guided detection
@@ -78,6 +78,9 @@ def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int
         centres.append((v, (b[0] + b[2]) / 2, (b[1] + b[3]) / 2))
     runs = {"ours": det.detect, "ours_refine": refined.detect,
             "windows": lambda frames: refined.detect_windows(frames, centres)}
+    if head_model:   # the full pass and then the head model on every grasper it found
+        runs["ours_head"] = Detector(model, threads=threads, conf_threshold=conf, iou_threshold=iou,
+                                     head_model=head_model).detect
     result: dict = {"model": str(model), "views": views, "frame": list(ims[0].shape[:2]),
                     "input": list(det.input_hw), "window": list(refined.window_hw), "full_every": full_every,
                     "threads": threads, "provider": det.provider,
@@ -161,7 +164,7 @@ def report(r: dict) -> str:
     lines = [f"detector bench: {r['views']} views of {r['frame'][1]}x{r['frame'][0]} -> input "
              f"{r['input'][0]}x{r['input'][1]}, {r['provider']}, {r['threads']} threads, "
              f"{r['cpu_count']} CPUs, load {r['load_avg_1m_before']:.1f}", f"{'':<14}{'median':>9}{'p99':>9}{'CPU':>9}  ms per frame set (CPU: process time, all threads)"]
-    for name in ("ours", "ours_refine", "windows", "stock", "ours_square", "ours_per_view", "ours_spinning",
+    for name in ("ours", "ours_head", "ours_refine", "windows", "stock", "ours_square", "ours_per_view", "ours_spinning",
                  "two_sessions"):
         v = r.get(name)
         if isinstance(v, dict):
@@ -190,7 +193,8 @@ def cmd_bench_detector(args) -> int:
     r = bench(model, Path(args.data), sets=args.sets, views=args.views, threads=args.threads or cfg.detector.threads,
               conf=cfg.detector.conf_threshold, iou=cfg.detector.iou_threshold, stock=not args.no_stock,
               ablation=args.ablation, window_hw=tuple(cfg.detector.window) or None,
-              full_every=cfg.detector.full_every, refine=cfg.detector.refine)
+              full_every=cfg.detector.full_every, refine=cfg.detector.refine,
+              head_model=cfg.resolve(cfg.detector.head_model) if cfg.detector.head_model else None)
     print(report(r))
     if args.out:
         Path(args.out).write_text(json.dumps(r, indent=1) + "\n")
