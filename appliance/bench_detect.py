@@ -60,7 +60,8 @@ def _stock(model: Path, ims, input_hw, conf: float, iou: float):
 def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int = 2, warmup: int = 10,
           conf: float = 0.35, iou: float = 0.6, stock: bool = True, ablation: bool = False,
           block: int = 30, window_hw: tuple[int, int] | None = None, full_every: int = 1,
-          refine: bool = False, head_model: Path | None = None) -> dict:
+          refine: bool = False, head_model: Path | None = None,
+          input_hw: tuple[int, int] | None = None) -> dict:
     """Median and p99 per frame set for ours (with a stage breakdown) and, if available, the stock predictor.
 
     Also ours with the refine pass, and the window pass of tracker-guided detection
@@ -68,9 +69,10 @@ def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int
     from .detect import Detector
 
     ims = load_views(data, views)
-    det = Detector(model, threads=threads, conf_threshold=conf, iou_threshold=iou)
+    size = {"input_hw": input_hw} if input_hw else {}    # the config's full pass (stock gets it too)
+    det = Detector(model, threads=threads, conf_threshold=conf, iou_threshold=iou, **size)
     refined = Detector(model, threads=threads, conf_threshold=conf, iou_threshold=iou, refine=True,
-                       window_hw=window_hw)
+                       window_hw=window_hw, **size)
     centres = []
     for v, dets in enumerate(det.detect(ims)):
         tools = sorted((d for d in dets if d.cls == 0), key=lambda d: -d.score)
@@ -80,7 +82,7 @@ def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int
             "windows": lambda frames: refined.detect_windows(frames, centres)}
     if head_model:   # the full pass and then the head model on every grasper it found
         runs["ours_head"] = Detector(model, threads=threads, conf_threshold=conf, iou_threshold=iou,
-                                     head_model=head_model).detect
+                                     head_model=head_model, **size).detect
     result: dict = {"model": str(model), "views": views, "frame": list(ims[0].shape[:2]),
                     "input": list(det.input_hw), "window": list(refined.window_hw), "full_every": full_every,
                     "threads": threads, "provider": det.provider,
@@ -194,7 +196,8 @@ def cmd_bench_detector(args) -> int:
               conf=cfg.detector.conf_threshold, iou=cfg.detector.iou_threshold, stock=not args.no_stock,
               ablation=args.ablation, window_hw=tuple(cfg.detector.window) or None,
               full_every=cfg.detector.full_every, refine=cfg.detector.refine,
-              head_model=cfg.resolve(cfg.detector.head_model) if cfg.detector.head_model else None)
+              head_model=cfg.resolve(cfg.detector.head_model) if cfg.detector.head_model else None,
+              input_hw=tuple(cfg.detector.input) or None)
     print(report(r))
     if args.out:
         Path(args.out).write_text(json.dumps(r, indent=1) + "\n")
