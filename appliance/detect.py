@@ -320,9 +320,9 @@ class Detector:
                 out[v] = [d for d in out[v] if d.cls != 0 or id(d) in kept]
 
     def detect_windows(self, images: Sequence[np.ndarray | None],
-                       centres: Sequence[tuple[int, float, float]],
-                       heads: bool = True) -> list[tuple[int, int, list[Detection]]]:
+                       centres: Sequence[tuple[int, float, float]]) -> list[tuple[int, int, list[Detection]]]:
         """Detections in native-resolution windows of ``window_hw``, all in one inference call.
+        Without the head model: the caller maps them to frame px and calls ``refine_heads``.
 
         centres: (view, x, y) per window, placed there and shifted to lie inside the frame.
         Returns per window (x0, y0, detections in window pixels); a view with no usable
@@ -353,10 +353,6 @@ class Detector:
         ident = Letterbox((wh, ww), wh, ww, 0, 0)
         for slot, (i, _, x0, y0) in enumerate(slots):
             result[i] = (x0, y0, self._decode(raw[slot], ident))
-        if heads and self.head is not None:
-            self.head_refined += self.head.refine([images[centres[i][0]] for i, *_ in slots],
-                                                  [result[i][2] for i, *_ in slots], self.head_kpt_conf,
-                                                  offsets=[(x0, y0) for _, _, x0, y0 in slots])
         return result
 
     def _infer(self, n: int, source: np.ndarray | None = None, key: str = "frames") -> np.ndarray:

@@ -145,7 +145,7 @@ class GuidedStage:
         of ``full``."""
         jobs = [(t, v, float(self._heads[t][v, 0]), float(self._heads[t][v, 1]))
                 for t, v in windows if images[v] is not None]
-        found = self.detector.detect_windows(images, [(v, x, y) for _, v, x, y in jobs], heads=False)
+        found = self.detector.detect_windows(images, [(v, x, y) for _, v, x, y in jobs])
         wh, ww = self.detector.window_hw
         out: list[list[Detection]] = [[] if im is None else list(self._beans[v]) for v, im in enumerate(images)]
         seen = [0] * len(self._heads)

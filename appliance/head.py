@@ -101,32 +101,30 @@ class HeadModel:
         np.multiply(crops[..., ::-1].transpose(0, 3, 1, 2), np.float32(1 / 255.0), out=self._batch[:n], casting="unsafe")
         return self.session.run(None, {self.input_name: self._batch[:n]})[0]
 
-    def refine(self, images, detections, threshold: float = 0.3, offsets=None) -> int:
+    def refine(self, images, detections, threshold: float = 0.3) -> int:
         """Replace, in ``detections`` (per view, lists of dataclasses with .keypoints (4, 2)
-        and .kpt_conf (4,)), every grasper (class 0) by one with the head model's wrist and
-        jaw tips. ``offsets`` per view (x0, y0): the detections are in window px. Returns how
-        many were refined."""
+        and .kpt_conf (4,), in image px), every grasper (class 0) by one with the head model's
+        wrist and jaw tips. Returns how many were refined."""
         jobs, crops = [], []
         for v, dets in enumerate(detections):
             im = images[v] if v < len(images) else None
             if im is None or not dets:
                 continue
-            off = np.zeros(2) if offsets is None else np.asarray(offsets[v], float)
             for i, d in enumerate(dets):
                 if d.cls != 0:
                     continue
-                kp, conf = np.asarray(d.keypoints, float) + off, np.asarray(d.kpt_conf, float)
+                kp, conf = np.asarray(d.keypoints, float), np.asarray(d.kpt_conf, float)
                 a = head_axis(kp, conf, threshold)
                 if a is None:
                     continue
                 M = crop_transform(kp[2], a)
-                jobs.append((v, i, d, M, off))
+                jobs.append((v, i, d, M))
                 crops.append(cut(im, M))
         if not jobs:
             return 0
         q = self.predict(np.stack(crops))
-        for (v, i, d, M, off), qi in zip(jobs, q):
-            p = to_image(M, qi) - off
+        for (v, i, d, M), qi in zip(jobs, q):
+            p = to_image(M, qi)
             kp = np.array(d.keypoints, float)
             kp[[0, 1, 2]] = p[[JAW_A, JAW_B, WRIST]]
             kp.setflags(write=False)

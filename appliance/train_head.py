@@ -171,9 +171,9 @@ def train(data: Path, out: Path, minutes: float, seed: int = 0, jitter: int = 3,
     torch.onnx.export(net, torch.zeros(1, 3, CROP, CROP), str(out), input_names=["crops"],
                       output_names=["keypoints"], dynamic_axes={"crops": {0: "n"}, "keypoints": {0: "n"}},
                       opset_version=17, dynamo=False)
-    import hashlib
+    from .train import sha256
 
-    report = {"model": str(out), "sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
+    report = {"model": str(out), "sha256": sha256(out),
               "parameters": int(sum(p.numel() for p in net.parameters())), "train_samples": len(X),
               "val_split": val_split, "val_samples": len(Xv), "minutes": (time.time() - t_train) / 60,
               "epochs": epoch, "steps": step, "seed": seed, "jitter": jitter, "width": width,
