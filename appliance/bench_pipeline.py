@@ -8,7 +8,10 @@ memory, sampled once a second (``--duration 600`` for the 10-minute soak).
 from __future__ import annotations
 
 import json
+import os
 import socket
+import threading
+import time
 import subprocess
 import sys
 from pathlib import Path
@@ -20,6 +23,40 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def thread_cpu_s() -> dict[int, float]:
+    """CPU seconds (user + system) of each of this process's threads, by native thread id."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out = {}
+    for task in Path("/proc/self/task").iterdir():
+        try:
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:           # the thread ended meanwhile
+            continue
+        out[int(task.name)] = (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def cpu_share(before: dict[int, float], after: dict[int, float], names: dict[int, str],
+              frames: int) -> dict:
+    """Core-ms per processed frame set, split into the pipeline's named threads and the rest
+    (ONNX Runtime's pool, Zenoh, EGL), and the whole process's share of the machine's cores."""
+    by = {}
+    for tid, s in after.items():
+        name = names.get(tid, "other")
+        by[name] = by.get(name, 0.0) + s - before.get(tid, 0.0)
+    per = {k: round(1e3 * v / max(frames, 1), 1) for k, v in sorted(by.items()) if v * 1e3 >= 0.05 * max(frames, 1)}
+    return {"core_ms_per_frame_set": round(sum(by.values()) * 1e3 / max(frames, 1), 1), "by_thread": per}
+
+
+def _cpu(cpu0: dict[int, float], wall0: float, last: dict, names: dict[int, str]) -> dict:
+    if not last:
+        return {"core_ms_per_frame_set": None, "by_thread": {}, "cores_busy": None, "cores": os.cpu_count()}
+    cpu1 = last["cpu"]
+    busy = sum(s - cpu0.get(t, 0.0) for t, s in cpu1.items()) / max(last["at"] - wall0, 1e-9)
+    return {**cpu_share(cpu0, cpu1, names, last["frames"]), "cores_busy": round(busy, 2),
+            "cores": os.cpu_count()}
 
 
 def rss_mb() -> float:
@@ -74,9 +111,17 @@ def bench_one(config: Path, duration_s: float, detector: str, fps: float | None)
     display = subprocess.Popen([sys.executable, "-c", DISPLAY, f"tcp/127.0.0.1:{port}",
                                 f"{cfg.zenoh.prefix}/{cfg.box}/**"],
                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    rss = []
+    rss, names, last = [], {}, {}
+
+    def on_second(_stats):
+        rss.append(rss_mb())
+        names.update({t.native_id: t.name for t in threading.enumerate() if t.native_id})
+        # the threads' CPU while they all still run (pipe.run ends them); the frame sets so far
+        last.update(cpu=thread_cpu_s(), at=time.monotonic(), frames=pipe.stats.processed)
+
     try:
-        pipe.run(duration_s, on_second=lambda s: rss.append(rss_mb()))
+        cpu0, wall0 = thread_cpu_s(), time.monotonic()
+        pipe.run(duration_s, on_second=on_second)
         snap = pipe.status().model_dump()
     finally:
         try:
@@ -96,6 +141,7 @@ def bench_one(config: Path, duration_s: float, detector: str, fps: float | None)
             "received": got, "rss_mb": {"first": rss[0] if rss else None, "max": max(rss) if rss else None,
                                         "last": rss[-1] if rss else None,
                                         "growth_second_half": (rss[-1] - rss[half]) if len(rss) > 2 else None},
+            "cpu": _cpu(cpu0, wall0, last, names),
             "errors": pipe.errors[:5]}
 
 
@@ -111,7 +157,10 @@ def format_result(r: dict) -> str:
                f" of {r['views']})" if r.get("detector_passes", {}).get("windows") else "")
             + "\n"
             f"    display received {r['received']['views']} views, {r['received']['poses']} poses; "
-            f"RSS {r['rss_mb']['first']:.0f} -> {r['rss_mb']['last']:.0f} MB (max {r['rss_mb']['max']:.0f})")
+            f"RSS {r['rss_mb']['first']:.0f} -> {r['rss_mb']['last']:.0f} MB (max {r['rss_mb']['max']:.0f})\n"
+            f"    CPU {r['cpu']['core_ms_per_frame_set']:.1f} core-ms a frame set, {r['cpu']['cores_busy']:.2f} of "
+            f"{r['cpu']['cores']} cores busy; by thread: "
+            + ", ".join(f"{k} {v:.1f}" for k, v in r["cpu"]["by_thread"].items()))
 
 
 def cmd_bench_pipeline(args) -> int:

@@ -5,6 +5,7 @@ the error names the Debian package that provides it.
 """
 from __future__ import annotations
 
+import ctypes
 import threading
 
 import moderngl
@@ -48,3 +49,23 @@ def shared_context() -> moderngl.Context:
         if _shared is None:
             _shared = create_context()
         return _shared
+
+
+_finish = None
+
+
+def finish() -> None:
+    """glFinish without the GIL. moderngl holds the GIL while it waits for llvmpipe to draw (in
+    ``fbo.read``), which stalls the detect thread; a ctypes call lets go of it. Call it with the
+    context current, before reading pixels; where EGL cannot be loaded, the read waits instead."""
+    global _finish
+    if _finish is None:
+        try:
+            egl = ctypes.CDLL("libEGL.so.1")
+            egl.eglGetProcAddress.restype = ctypes.c_void_p
+            egl.eglGetProcAddress.argtypes = [ctypes.c_char_p]
+            addr = egl.eglGetProcAddress(b"glFinish")
+            _finish = ctypes.CFUNCTYPE(None)(addr) if addr else (lambda: None)
+        except OSError:
+            _finish = lambda: None  # noqa: E731
+    _finish()

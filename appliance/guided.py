@@ -110,10 +110,9 @@ class GuidedStage:
     def read(self, fs) -> list[np.ndarray | None]:
         """The images this frame set's passes will read, decoded; None for the views they skip."""
         *_, read = self._plan_for(fs)
-        frames = getattr(fs, "frames", None)
-        if frames is None:      # a frame set of plain images (bench, eval)
+        if getattr(fs, "frames", None) is None:      # a frame set of plain images (bench, eval)
             return [im if r else None for im, r in zip(fs.images(), read)]
-        return [f.image if r and f is not None else None for f, r in zip(frames, read)]
+        return fs.images(read)
 
     def detect_frameset(self, fs) -> list[list[Detection]]:
         images = self.read(fs)

@@ -164,3 +164,25 @@ def test_caliscope_timestamps_regroup_into_their_sync_index():
     tight.push_many(frames)
     tight.flush()
     assert tight.stats.incomplete > 0 and tight.stats.missing["cam_3"] > 0
+
+
+def test_frameset_images_decodes_only_what_is_read_and_exactly():
+    """images(read) decodes the views asked for (side by side) to the same pixels as one
+    cv2.imdecode each, leaves the others encoded, and keeps a missing or undecodable view None."""
+    import cv2
+
+    from drivers.source import EncodedFrame, FrameSet
+
+    rng = np.random.default_rng(3)
+    imgs = [rng.integers(0, 255, (48, 64, 3), np.uint8) for _ in range(4)]
+    jpegs = [cv2.imencode(".jpg", im)[1].tobytes() for im in imgs]
+    frames = tuple(EncodedFrame(f"cam{v}", j, 0, 7) for v, j in enumerate(jpegs[:3])) + (
+        EncodedFrame("cam3", b"not a jpeg", 0, 7), None)
+    fs = FrameSet(7, 0, tuple(f"cam{v}" for v in range(5)), frames)
+    out = fs.images([True, False, True, True, True])
+    assert out[1] is None and not frames[1].decoded
+    for v in (0, 2):
+        assert np.array_equal(out[v], cv2.imdecode(np.frombuffer(jpegs[v], np.uint8), cv2.IMREAD_COLOR))
+    assert out[3] is None and frames[3].decoded          # bad bytes: tried once, None
+    assert out[4] is None                                 # missing view
+    assert np.array_equal(fs.images()[1], cv2.imdecode(np.frombuffer(jpegs[1], np.uint8), cv2.IMREAD_COLOR))

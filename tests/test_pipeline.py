@@ -135,3 +135,14 @@ def test_degrader_levels():
     d.update(40.0)
     d.update(10.0)                           # an interruption restarts the count
     assert d.update(40.0) == 1
+
+
+def test_bench_cpu_share_splits_core_ms_by_thread():
+    from appliance.bench_pipeline import cpu_share, thread_cpu_s
+
+    before = {1: 1.0, 2: 0.5, 3: 0.0}
+    after = {1: 3.0, 2: 0.5, 3: 1.0, 4: 0.2}          # thread 4 started meanwhile
+    got = cpu_share(before, after, {1: "MainThread", 3: "render"}, frames=100)
+    assert got == {"core_ms_per_frame_set": 32.0, "by_thread": {"MainThread": 20.0, "other": 2.0, "render": 10.0}}
+    import threading
+    assert threading.get_native_id() in thread_cpu_s()

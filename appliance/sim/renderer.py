@@ -12,12 +12,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import moderngl
 import numpy as np
 import trimesh
 
 from ..errors import RenderError
-from ..gl import create_context
+from ..gl import create_context, finish
 from ..rig import Camera
 from . import meshes
 from .scene import Look, Scene
@@ -169,11 +170,13 @@ class Renderer:
         a ``static_layer`` of this camera and look to draw the moving parts over (the box's
         pixels then read id 0)."""
         self._draw(scene, camera, look, draw_box, self.fbo, static)
-        rgb = np.frombuffer(self.fbo.read(components=3, attachment=0), np.uint8)
-        ids = np.frombuffer(self.fbo.read(components=1, attachment=1), np.uint8)
-        rgb = rgb.reshape(self.height, self.width, 3)[::-1, :, ::-1]
-        ids = ids.reshape(self.height, self.width)[::-1]
-        return View(np.ascontiguousarray(rgb), np.ascontiguousarray(ids))
+        finish()
+        h, w = self.height, self.width
+        rgb = np.frombuffer(self.fbo.read(components=3, attachment=0), np.uint8).reshape(h, w, 3)
+        ids = np.frombuffer(self.fbo.read(components=1, attachment=1), np.uint8).reshape(h, w)
+        # GL's rows run bottom-up and it reads RGB: OpenCV turns both without the GIL (numpy's
+        # strided copy held it for 2 ms a 640x480 view, stalling the detect thread)
+        return View(cv2.cvtColor(cv2.flip(rgb, 0), cv2.COLOR_RGB2BGR), cv2.flip(ids, 0))
 
     def _draw(self, scene: Scene, camera: Camera, look: Look, draw_box: bool,
               fbo: moderngl.Framebuffer, static: moderngl.Framebuffer | None = None) -> None:
