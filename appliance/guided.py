@@ -28,9 +28,20 @@ view with neither a window nor a full pass is neither decoded nor run. With 10
 views the triangulation has views to spare, and the frame budget does not; a
 second tool then costs views per tool, not frame time. ``read(fs)`` decodes what
 the frame set's passes will read; ``detect_frameset(fs)`` runs them.
+
+``pose_every`` (with a head model): between full passes the pose model's window runs in view
+v only in frame sets k with (k + v) % pose_every == 0 (0: never). In the other views the head
+model alone follows each tracked tool: its crop is placed where the tool's wrist and shaft
+project from the last frame set, once more where the head model then puts the wrist, and its
+wrist and jaw tips are that view's detection (the shaft point, the tracker's own, is not).
+A 96x96 crop costs a fraction of a 160x224 window. The head model cannot say that a tool has
+gone, so it follows a tool only in views where the pose model found it within ``full_every``
+frame sets, never a held one; a tool stays tracked only while the pose model finds it in
+``min_views`` views within ``full_every`` frame sets; otherwise every view looks again.
 """
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -46,8 +57,12 @@ class GuidedStage:
     """``detect_frameset(fs)`` -> V lists of Detection; ``observe(rec)`` after tracking."""
 
     def __init__(self, detector: Detector, rig: Rig, full_every: int, min_views: int = 2,
-                 gate: float = 0.3, staggered: bool = False, max_windows: int = 0):
+                 gate: float = 0.3, staggered: bool = False, max_windows: int = 0,
+                 pose_every: int = 1):
         self.staggered = bool(staggered)
+        self.pose_every = int(pose_every) if getattr(detector, "head", None) is not None else 1
+        self.shaft_mm = 30.0           # the image's shaft axis: wrist and a point this far up the shaft
+        self.followed = 0              # head-model-only detections made
         self.max_windows = int(max_windows)   # 0: one per tracked tool in every view it is in
         self.views_skipped = 0
         # view -> (frame set, (n, 2) wrists) of the graspers no tracked tool explained in its whole frame
@@ -67,6 +82,9 @@ class GuidedStage:
         self._force_full = True
         self._beans: list[list[Detection]] = [[] for _ in range(len(rig))]
         self._heads: list[np.ndarray] = []        # per tool (V, 2) window centres, NaN = not in view
+        self._axes: list[np.ndarray] = []         # per tool (V, 2, 2) wrist and shaft px, NaN = unknown
+        self._confirmed: list[np.ndarray] = []    # per tool (V,) the last k a pose pass found it there
+        self._placed: list[list[np.ndarray]] = []  # per view the followed wrists' first places
         self._sizes = np.array([c.size for c in rig.cameras], float)   # (V, 2) width, height
 
     # -- the schedule ----------------------------------------------------------------------------
@@ -80,18 +98,19 @@ class GuidedStage:
         return (self._force_full or self._since_full is None or not self._heads
                 or (not self.staggered and self._since_full + 1 >= self.full_every))
 
-    def _plan_for(self, fs) -> tuple[bool, list[int], list[tuple[int, int]], list[bool]]:
+    def _plan_for(self, fs) -> tuple[bool, list[int], list[tuple[int, int]], list[tuple[int, int]], list[bool]]:
         """This frame set's passes, decided once: (a full pass of every view, the views with a
-        staggered full pass, the windows as (tool, view), which views are read at all)."""
+        staggered full pass, the pose model's windows and the head model's crops as
+        (tool, view), which views are read at all)."""
         if self._plan is not None and self._plan[0] is fs:
             return self._plan[1:]
         V = len(self.rig)
         self._k += 1
         if self._searching():
             half = [v for v in range(V) if (self._k + v) % 2 == 0]
-            plan = (False, half, [], [v in half for v in range(V)])
+            plan = (False, half, [], [], [v in half for v in range(V)])
         elif self._due_full():
-            plan = (True, [], [], [True] * V)
+            plan = (True, [], [], [], [True] * V)
         else:
             full = [v for v in range(V) if (self._k + v) % self.full_every == 0] if self.staggered else []
             # per tool the views it projects into, in turn from k (each tool from its own offset,
@@ -100,12 +119,21 @@ class GuidedStage:
                            key=lambda v, t=t: (v - self._k - t * V // 2) % V)
                     for t, h in enumerate(self._heads)]
             jobs = [(t, c[r]) for r in range(V) for t, c in enumerate(cand) if r < len(c)]
+            follow = []
+            if self.pose_every != 1:   # the head model alone where the pose model's turn is not
+                follow = [(t, v) for t, v in jobs if not self._pose_turn(v)
+                          and np.isfinite(self._axes[t][v]).all()
+                          and self._k - self._confirmed[t][v] < self.full_every]
+                jobs = [j for j in jobs if j not in follow]
             if self.max_windows:
                 jobs = jobs[:self.max_windows]
-            read = [v in full or any(v == w for _, w in jobs) for v in range(V)]
-            plan = (False, full, sorted(jobs), read)
+            read = [v in full or any(v == w for _, w in jobs + follow) for v in range(V)]
+            plan = (False, full, sorted(jobs), sorted(follow), read)
         self._plan = (fs, *plan)
         return plan
+
+    def _pose_turn(self, v: int) -> bool:
+        return self.pose_every > 0 and (self._k + v) % self.pose_every == 0
 
     def read(self, fs) -> list[np.ndarray | None]:
         """The images this frame set's passes will read, decoded; None for the views they skip."""
@@ -116,7 +144,7 @@ class GuidedStage:
 
     def detect_frameset(self, fs) -> list[list[Detection]]:
         images = self.read(fs)
-        whole, full, jobs, read = self._plan_for(fs)
+        whole, full, jobs, follow, read = self._plan_for(fs)
         self._plan = None
         if whole:
             self._unexplained.clear()
@@ -135,8 +163,53 @@ class GuidedStage:
         for v, r in enumerate(read):      # a view not read keeps its beans, not its graspers
             if not r:
                 out[v] = list(self._beans[v])
+        placed = self._place(images, follow) if follow else None
         if hasattr(self.detector, "refine_heads"):   # the graspers kept, in one head-model call
-            self.detector.refine_heads(images, out)
+            both = [o + p for o, p in zip(out, placed)] if placed else out
+            self.detector.refine_heads(images, both)
+            if placed:
+                out, placed = [b[:len(o)] for b, o in zip(both, out)], [b[len(o):] for b, o in zip(both, out)]
+        if placed:
+            radius = self.merge * min(self.detector.window_hw)
+            for v, found in enumerate(self._followed(images, placed)):
+                if found:    # where another tool's window found this one too, that detection wins
+                    out[v] = _dedupe_tools(out[v] + found, radius)
+        if self.pose_every != 1 and self._heads:
+            recent = [int((c > self._k - self.full_every).sum()) for c in self._confirmed]
+            if min(recent) < self.min_views:
+                self._force_full = True
+        return out
+
+    def _place(self, images, follow: list[tuple[int, int]]) -> list[list[Detection]]:
+        """Per view the graspers of ``follow`` (tool, view) for the head model alone: first where
+        the last frame set's wrist and shaft project, then (this call) where it finds the wrist.
+        Refined once more with the pose model's graspers; see ``_followed``."""
+        out: list[list[Detection]] = [[] for _ in images]
+        for t, v in follow:
+            if images[v] is not None:
+                wrist, shaft = self._axes[t][v]
+                kp = np.array([wrist, wrist, wrist, shaft])
+                box = np.concatenate([wrist, wrist]) + [-40.0, -40.0, 40.0, 40.0]
+                out[v].append(Detection(GRASPER, 0.5, box, kp, np.array([0.0, 0.0, 1.0, 1.0])))
+        self._placed = [[d.keypoints[WRIST] for d in dets] for dets in out]
+        self.detector.refine_heads(images, out)
+        return out
+
+    def _followed(self, images, placed: list[list[Detection]]) -> list[list[Detection]]:
+        """The followed graspers as detections, their shaft points left out (kpt_conf 0: the
+        tracker's, not a measurement); a wrist found far from where the tool was, or off the
+        image, is not this tool."""
+        reach = self.gate * min(self.detector.window_hw)
+        out = []
+        for v, (dets, starts) in enumerate(zip(placed, self._placed)):
+            fh, fw = images[v].shape[:2] if images[v] is not None else (0, 0)
+            out.append([dataclasses.replace(d, kpt_conf=np.array([0.9, 0.9, 0.9, 0.0]),
+                                            box=np.concatenate([d.keypoints[:3].min(axis=0) - 8,
+                                                                d.keypoints[:3].max(axis=0) + 8]))
+                        for d, p in zip(dets, starts)
+                        if np.hypot(*(d.keypoints[WRIST] - p)) <= reach
+                        and 0 <= d.keypoints[WRIST, 0] < fw and 0 <= d.keypoints[WRIST, 1] < fh])
+            self.followed += len(out[v])
         return out
 
     def _windows(self, images, full: list[int], windows: list[tuple[int, int]]) -> list[list[Detection]]:
@@ -162,6 +235,8 @@ class GuidedStage:
                         close = np.array([d.cls == GRASPER and np.hypot(*(head_centre(d) - head[v]))
                                           <= self.gate * min(ww, wh) for d in whole[v]], bool)
                         seen[t] += bool(close.any())
+                        if close.any():
+                            self._confirmed[t][v] = self._k
                         near |= close
                 new = [d.keypoints[WRIST] for d, n in zip(whole[v], near) if d.cls == GRASPER and not n]
                 if new and self._heads:   # searching, everything is new: the reconstruction finds it
@@ -178,6 +253,7 @@ class GuidedStage:
             if tools and min(tools)[0] <= self.gate * min(ww, wh):
                 out[v].append(to_frame(dets[min(tools)[1]], x0, y0, ww, wh, fw, fh))
                 seen[t] += 1
+                self._confirmed[t][v] = self._k
             beans = [to_frame(d, x0, y0, ww, wh, fw, fh) for d in dets if d.cls != GRASPER]
             if beans:  # the window's beans replace the held ones inside it
                 out[v] = [d for d in out[v] if d.cls == GRASPER or not inside(d, x0, y0, ww, wh)] + beans
@@ -185,7 +261,7 @@ class GuidedStage:
         radius = self.merge * min(ww, wh)
         for v in range(len(out)):
             out[v] = _dedupe_tools(out[v], radius)
-        if any(n < self.min_views for n in seen):
+        if self.pose_every == 1 and any(n < self.min_views for n in seen):
             self._force_full = True
         return out
 
@@ -210,7 +286,8 @@ class GuidedStage:
     # -- where to look next ----------------------------------------------------------------------
     def observe(self, rec: Reconstruction) -> None:
         """Place next frame set's windows from this one's (tracked) tools."""
-        heads = []
+        heads, axes, confirmed = [], [], []
+        V = len(self.rig)
         for tool in rec.tools:
             X = tool.keypoints_mm[np.isfinite(tool.keypoints_mm).all(axis=1)]
             if len(X) == 0:
@@ -221,11 +298,28 @@ class GuidedStage:
             wh = self._sizes
             off = (centre < 0).any(axis=1) | (centre >= wh).any(axis=1)
             centre[off] = np.nan
-            if not any(self._same_tool(centre, h) for h in heads):
-                heads.append(centre)
+            if any(self._same_tool(centre, h) for h in heads):
+                continue
+            heads.append(centre)
+            axes.append(self._axis_px(tool, off))
+            # a tool tracked before keeps its confirmations; a new one, or any after a whole
+            # pass, was just found by the pose model
+            old = [i for i, h in enumerate(self._heads) if self._same_tool(centre, h)]
+            fresh = not old or self._since_full == 0
+            confirmed.append(np.full(V, self._k) if fresh else self._confirmed[old[0]].copy())
         if len(heads) < len(self._heads) or (self._heads and not heads):
             self._force_full = True                         # a tool was lost: look everywhere
-        self._heads = heads
+        self._heads, self._axes, self._confirmed = heads, axes, confirmed
+
+    def _axis_px(self, tool, off: np.ndarray) -> np.ndarray:
+        """(V, 2, 2) the tool's wrist and a point up its shaft in each view, NaN where unknown."""
+        w, u = tool.keypoints_mm[WRIST], tool.shaft_dir
+        out = np.full((len(self.rig), 2, 2), np.nan)
+        # a held tool (no view found it) is looked for by the pose model, not followed
+        if not tool.held and np.isfinite(w).all() and np.isfinite(u).all():
+            out[:] = self.rig.project(np.stack([w, w - self.shaft_mm * u]))
+            out[off] = np.nan
+        return out
 
     def _same_tool(self, a: np.ndarray, b: np.ndarray) -> bool:
         """Two tracked tools whose heads project within the merge radius in most common views

@@ -103,6 +103,8 @@ class Reconstructor:
         self.max_opening_deg = max_opening_deg
         self.ports = np.asarray(ports, float).reshape(-1, 3)
         self.port_max_deg = port_max_deg
+        self.prior_shaft_mm = 30.0              # a tracked tool this near gives its shaft direction
+        self._shaft_priors = np.empty((0, 6))
         self.P = rig.P
         self.reject_px = reject_threshold_px
         self.min_views = min_views
@@ -292,6 +294,13 @@ class Reconstructor:
             rw, ra = rays[:, 0], rays[:, 1]
             u = oriented(shaft_direction(rw, ra, np.array([min(w[v, WRIST], w[v, SHAFT]) for v in sv])), X)
         u, port = through_port(X[WRIST], u, self.ports, self.port_max_deg)
+        if not np.isfinite(port).all():
+            # fewer than two views saw the shaft, or too few to place it near a port: the port
+            # its track came through (a tool does not change trocars while tracked)
+            prior = self._prior_shaft(X[WRIST])
+            held, held_port = through_port(X[WRIST], prior, self.ports, self.port_max_deg)
+            if np.isfinite(held_port).all() or not np.isfinite(u).all():
+                u, port = held, held_port
         used = tri.used.copy()
         fit = None
         if self.jaw_length_mm > 0:
@@ -314,6 +323,16 @@ class Reconstructor:
         else:
             ang = np.nan
         return ToolEstimate(X, used.T.copy(), bpe, u, ang, uv, port_mm=port)
+
+    def _prior_shaft(self, wrist: np.ndarray) -> np.ndarray:
+        """The shaft direction (3,) of the tracked tool whose wrist was nearest ``wrist`` (within
+        the tracker's gate), else NaN: it picks the port, or stands in where there are none."""
+        tracked = self._shaft_priors
+        if not len(tracked) or not np.isfinite(wrist).all():
+            return np.full(3, np.nan)
+        d = np.linalg.norm(tracked[:, :3] - wrist, axis=1)
+        i = int(np.argmin(d))
+        return tracked[i, 3:].copy() if d[i] <= self.prior_shaft_mm else np.full(3, np.nan)
 
     def _tools(self, groups: list[dict[int, object]]) -> list[ToolEstimate]:
         """One estimate per group; then groups whose wrists land within ``tool_merge_mm`` are one
@@ -358,8 +377,10 @@ class Reconstructor:
 
     def __call__(self, detections: list[list], priors: dict[int, np.ndarray] | None = None) -> Reconstruction:
         """detections: per view (V lists; None or [] for a missing view). priors:
-        per class, last frame's 3D anchors (M, 3) (wrists, bean centres) to match first."""
+        per class, last frame's 3D anchors (M, 3) (wrists, bean centres) to match first; "shaft":
+        (T, 6) tracked wrists and their shaft directions, for a tool whose shaft too few views saw."""
         priors = priors or {}
+        self._shaft_priors = np.asarray(priors.get("shaft", np.empty((0, 6))), float).reshape(-1, 6)
         if len(detections) != len(self.rig):
             raise ValueError(f"{len(detections)} views of detections for a rig of {len(self.rig)}")
         tools = tuple(t for t in self._tools(self.associate(detections, GRASPER, priors.get(GRASPER)))

@@ -194,7 +194,8 @@ def build_detector(cfg: ApplianceConfig, clip: Clip | None = None, rig: Rig | No
         from .guided import GuidedStage
 
         return GuidedStage(det, rig or build_rig(cfg), cfg.detector.full_every, cfg.reconstruct.min_views,
-                           staggered=cfg.detector.staggered, max_windows=cfg.detector.max_windows)
+                           staggered=cfg.detector.staggered, max_windows=cfg.detector.max_windows,
+                           pose_every=cfg.detector.pose_every)
     return ModelStage(det)
 
 

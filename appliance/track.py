@@ -97,13 +97,16 @@ class Tracker:
             return k[2] if np.isfinite(k[2]).all() else np.nanmean(k[:2], axis=0)
         return est.position_mm
 
-    def priors(self) -> dict[int, np.ndarray]:
-        """Live tracks' 3D anchors per class (0 graspers, 1 beans), for fast association."""
-        out = {}
+    def priors(self) -> dict[int | str, np.ndarray]:
+        """Live tracks' 3D anchors per class (0 graspers, 1 beans), for fast association, and
+        "shaft": (T, 6) each tool's wrist and shaft direction, where both are known."""
+        out: dict[int | str, np.ndarray] = {}
         for cls, tracks in ((0, self.tools), (1, self.beans)):
             pts = [self._anchor(t.last) for t in tracks]
             pts = [p for p in pts if np.isfinite(p).all()]
             out[cls] = np.array(pts).reshape(-1, 3)
+        shafts = [np.concatenate([t.last.keypoints_mm[2], t.last.shaft_dir]) for t in self.tools]
+        out["shaft"] = np.array([s for s in shafts if np.isfinite(s).all()]).reshape(-1, 6)
         return out
 
     def update(self, rec: Reconstruction, t_s: float) -> Reconstruction:

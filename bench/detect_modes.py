@@ -33,7 +33,7 @@ from appliance.reconstruct import Reconstructor  # noqa: E402
 from appliance.runtime import ModelStage, build_rig, render_clip  # noqa: E402
 from appliance.track import Tracker  # noqa: E402
 
-# (name, full_every (negative: staggered), window, refine, input[, max_windows])
+# (name, full_every (negative: staggered), window, refine, input[, max_windows[, pose_every]])
 MODES = [
     ("full", 1, None, False, None),
     ("full+refine 160x224", 1, (160, 224), True, None),
@@ -66,6 +66,11 @@ MODES = [
     ("staggered 4 160x224 input 192x256 max 2 windows", -4, (160, 224), False, (192, 256), 2),
     ("staggered 4 160x224 input 192x256 max 3 windows", -4, (160, 224), False, (192, 256), 3),
     ("staggered 4 160x224 input 192x256 max 4 windows", -4, (160, 224), False, (192, 256), 4),
+    # between full passes the head model alone, the pose model's window every 2nd frame set / never
+    ("staggered 4 input 192x256 pose windows every 2", -4, (160, 224), False, (192, 256), 0, 2),
+    ("staggered 4 input 192x256 pose windows never", -4, (160, 224), False, (192, 256), 0, 0),
+    ("staggered 4 input 192x256 max 6 windows pose windows every 2", -4, (160, 224), False, (192, 256), 6, 2),
+    ("staggered 4 input 192x256 max 6 windows pose windows never", -4, (160, 224), False, (192, 256), 6, 0),
 ]
 
 
@@ -98,7 +103,8 @@ def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
         det = Detector(model, window_hw=window, refine=refine, **({"input_hw": inp} if inp else {}),
                        head_model=cfg.resolve(cfg.detector.head_model) if cfg.detector.head_model else None)
         # a negative full_every: staggered full passes (guided.py)
-        stage = (GuidedStage(det, rig, abs(every), staggered=every < 0, max_windows=more[0] if more else 0)
+        stage = (GuidedStage(det, rig, abs(every), staggered=every < 0, max_windows=more[0] if more else 0,
+                             pose_every=more[1] if len(more) > 1 else 1)
                  if abs(every) > 1 else ModelStage(det))
         rec, tracker = Reconstructor.from_config(rig, cfg), Tracker.from_config(cfg)  # the config's ports, smoothing
         err, ms, tools = {"jaw_mm": [], "wrist_mm": [], "shaft_deg": []}, [], []

@@ -195,7 +195,7 @@ def test_max_windows_are_shared_by_the_tools_each_in_its_own_turn(fixed_one, rig
     st.detect_frameset(fs)                 # k = 1: full
     _track_at_head(st, rig)
     st._heads = st._heads * 2              # the same head twice: two tools as far as the plan goes
-    whole, full, jobs, read = st._plan_for(fs)       # k = 2
+    whole, full, jobs, _, read = st._plan_for(fs)       # k = 2
     assert not whole and full == []
     assert jobs == [(0, 2), (0, 3), (1, 0), (1, 4)]
     assert read == [True, False, True, True, True]
@@ -231,8 +231,9 @@ def test_guided_matches_full_passes_on_the_simulated_clip():
     rig = build_rig(cfg)
     images = [[cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in s] for s in clip.jpegs]
     results = {}
-    for full_every in (1, 4):
-        d = cfg.detector.model_copy(update={"full_every": full_every, "window": [160, 224]})
+    for full_every, pose_every in ((1, 1), (4, 1), (4, 0)):
+        d = cfg.detector.model_copy(update={"full_every": full_every, "window": [160, 224],
+                                            "pose_every": pose_every})
         stage = build_detector(cfg.model_copy(update={"detector": d}), clip, rig)
         rec, tracker = Reconstructor(rig), Tracker()
         wrist, tools = [], []
@@ -244,8 +245,13 @@ def test_guided_matches_full_passes_on_the_simulated_clip():
             gt = clip.truths[i].keypoints_3d
             for t in r.tools:
                 wrist.append(min(np.linalg.norm(t.keypoints_mm[2] - g[2]) for g in gt))
-        results[full_every] = (np.nanmedian(wrist), np.mean(tools), stage)
-    (full_err, full_tools, _), (g_err, g_tools, g) = results[1], results[4]
+        results[full_every, pose_every] = (np.nanmedian(wrist), np.mean(tools), stage)
+    (full_err, full_tools, _), (g_err, g_tools, g) = results[1, 1], results[4, 1]
+    f_err, f_tools, f = results[4, 0]
+    print(f"followed by the head model ({f.followed} detections): wrist {f_err:.1f} mm, {f_tools:.2f} tools")
+    assert f.followed >= len(images) and f.window_passes >= len(images) // 2
+    assert f_tools <= max(1.2, full_tools + 0.1), (f_tools, full_tools)
+    assert f_err <= 1.25 * full_err + 0.5, (f_err, full_err)
     print(f"full passes: wrist {full_err:.1f} mm, {full_tools:.2f} tools; guided ({g.full_passes} full, "
           f"{g.window_passes} windows): wrist {g_err:.1f} mm, {g_tools:.2f} tools")
     assert g.window_passes >= len(images) // 2, (g.full_passes, g.window_passes)
@@ -293,3 +299,45 @@ def test_searching_with_both_arrays_reads_half_the_views_in_turn(fixed_one):
     _track_at_head(st, rig10)
     st.detect_frameset(_encoded_frameset(4, 10))
     assert (st.full_passes, st.search_passes, st.window_passes) == (1, 2, 1)
+
+
+def test_pose_every_follows_with_the_head_model_only_where_the_pose_model_found_the_tool(fixed_one, rig):
+    """pose_every 0, staggered every 4th: between full passes the head model alone follows a
+    tracked tool in the views where the pose model found it lately; a view where it has not
+    (or a held tool) gets the pose model's window instead. Followed detections carry no shaft
+    point (the tracker's, not a measurement)."""
+    import dataclasses
+
+    from test_head import HEAD as HEAD_MODEL
+
+    if not HEAD_MODEL.is_file():
+        pytest.skip(f"no shipped head model at {HEAD_MODEL}")
+    det = Detector(fixed_one, window_hw=(256, 320), head_model=HEAD_MODEL)
+    st = GuidedStage(det, rig, full_every=4, staggered=True, pose_every=0)
+    fs = _frames()
+    tool = np.array([[5, 0, 10], [-5, 0, 10], [0, 10, 15], [0, 40, 30]], float)
+    st.detect_frameset(fs)                         # k = 1: the whole frame everywhere
+    st.observe(_rec([tool]))                       # just after a whole pass: confirmed everywhere
+    assert np.isfinite(st._axes[0]).all()
+    st._confirmed[0][3] -= 10                      # the pose model has not seen it in view 3 lately
+    whole, full, jobs, follow, read = st._plan_for(fs)
+    assert not whole and full == [2]               # k = 2: view 2's whole frame
+    assert jobs == [(0, 3)]
+    assert follow == [(0, 0), (0, 1), (0, 4)]
+    out = st.detect_frameset(fs)
+    assert st.followed >= 1
+    for v, dets in enumerate(out):
+        for d in dets:
+            if d.cls == 0 and d.kpt_conf[3] == 0:  # followed: only in the views planned so
+                assert (0, v) in follow
+                assert np.isfinite(d.keypoints[:3]).all()
+    # a held tool is looked for by the pose model, not followed
+    held = _rec([tool])
+    st.observe(dataclasses.replace(held, tools=(dataclasses.replace(held.tools[0], held=True),)))
+    *_, follow, _ = st._plan_for(SimpleNamespace(images=fs.images))
+    assert follow == []
+
+
+def test_pose_every_needs_a_head_model(fixed_one, rig):
+    st = GuidedStage(Detector(fixed_one, window_hw=(256, 320)), rig, full_every=4, pose_every=0)
+    assert st.pose_every == 1                      # nothing to follow with: windows as before

@@ -201,3 +201,35 @@ def test_two_handed_clip_two_tracks_that_keep_their_ids(gl_ctx):
             ids[int(np.argmin(d))].add(tool.track_id)
     assert both >= 15
     assert len(ids[0]) == len(ids[1]) == 1 and ids[0] != ids[1]
+
+
+def test_a_tool_whose_shaft_few_views_saw_takes_its_tracks_port(sim5, frames):
+    """Only one view has the shaft point: eq. 1-2 cannot run, so the shaft direction comes
+    from the port that the tracked tool nearest the wrist points to; a tracked tool too far
+    away gives nothing. Two views with wildly wrong shaft points (no port within reach) also
+    fall back to the track's port."""
+    import dataclasses
+
+    ported = Reconstructor(sim5.rig, ports=list(PORTS.values()))
+    for i, fs in enumerate(frames[:4]):
+        dets = OracleDetector(noise_px=1.0, seed=30 + i).detect_truth(fs.truth)
+        seen = [v for v, ds in enumerate(dets) if any(d.cls == 0 for d in ds)]
+        one = [[d if d.cls != 0 or v == seen[0] else
+                dataclasses.replace(d, kpt_conf=np.array([1.0, 1.0, 1.0, 0.0])) for d in ds]
+               for v, ds in enumerate(dets)]
+        alone = ported(one).tools[0]
+        assert np.isnan(alone.port_mm).all() and np.isnan(alone.shaft_dir).all()
+        wrist = fs.truth.keypoints_3d[0, 2]
+        truth_dir = -fs.truth.shaft_axis[0]
+        near = {"shaft": np.concatenate([wrist + 3.0, truth_dir + [0.1, 0, 0]])[None]}
+        t = ported(one, near).tools[0]
+        assert np.array_equal(t.port_mm, np.array(PORTS["right"]))
+        assert _angle(t.shaft_dir, truth_dir) < 1.0
+        far = {"shaft": np.concatenate([wrist + 100.0, truth_dir])[None]}
+        assert np.isnan(ported(one, far).tools[0].port_mm).all()
+        # every view's shaft point thrown 150 px sideways: eq. 1-2 lands far from any port
+        bad = [[d if d.cls != 0 else dataclasses.replace(
+                    d, keypoints=d.keypoints + np.array([[0, 0], [0, 0], [0, 0], [150.0, 150.0]]))
+                for d in ds] for ds in dets]
+        assert np.isnan(ported(bad).tools[0].port_mm).all()
+        assert np.array_equal(ported(bad, near).tools[0].port_mm, np.array(PORTS["right"]))

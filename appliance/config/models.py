@@ -43,6 +43,11 @@ class Detector(Strict):
     # views, where the triangulation has views to spare: a second tool then costs views per tool,
     # not frame time (guided.py).
     max_windows: int = Field(0, ge=0, le=256)
+    # with full_every > 1 and a head model: between full passes the pose model's window runs in a
+    # view every pose_every-th frame set; in the others the head model alone follows the tracked
+    # tools from where they project (a 96x96 crop, not a 160x224 window). 1: windows every frame
+    # set; 0: windows only where the pose model has not found the tool lately (guided.py).
+    pose_every: int = Field(1, ge=0, le=30)
     # OKS per-keypoint constants k_i (paper eq. 7), per class: jaw, jaw, wrist, shaft for a
     # grasper; a bean's four slots all hold its centre, and a bean is ~15 px, so its k is wider
     # (k 0.1 of a 15 px bean: OKS 0.5 at ~1.8 px)
