@@ -19,8 +19,8 @@ full pass in frame sets k with (k + v) % full_every == 0 and windows otherwise, 
 every frame set costs about the same (a full pass of all views is the latency p99
 otherwise). Early full passes still cover every view.
 
-Searching (staggered, both arrays): while nothing is tracked, half the views have
-their whole frame each frame set, in turn, instead of every view.
+Searching (staggered, 4 views or more): while nothing is tracked, half the views have
+their whole frame each frame set, in turn, instead of every view (5 views: 2 or 3).
 
 ``max_windows``: between full passes, at most this many windows per frame set,
 shared round-robin by the tracked tools, each taking its views in turn from k; a
@@ -89,9 +89,9 @@ class GuidedStage:
 
     # -- the schedule ----------------------------------------------------------------------------
     def _searching(self) -> bool:
-        """Nothing tracked since the last full pass, with both arrays: the search for a tool
-        looks at half the views a frame set, in turn (two views that see it triangulate it)."""
-        return (self.staggered and len(self.rig) > 5 and not self._heads and not self._force_full
+        """Nothing tracked since the last full pass (staggered, 4 views or more): the search for
+        a tool looks at half the views a frame set, in turn (two views that see it triangulate it)."""
+        return (self.staggered and len(self.rig) >= 4 and not self._heads and not self._force_full
                 and self._since_full is not None)
 
     def _due_full(self) -> bool:

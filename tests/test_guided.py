@@ -281,23 +281,25 @@ def test_staggered_new_graspers_that_disagree_in_3d_bring_no_full_pass(fixed):
     assert sorted(st._unexplained) == [2, 3, 7, 8] and st._force_full
 
 
-def test_searching_with_both_arrays_reads_half_the_views_in_turn(fixed_one):
-    """Nothing tracked after a full pass, 10 views: each frame set runs the whole frame of the
-    views v with (k + v) even and leaves the others encoded; once a tool is tracked, windows."""
+@pytest.mark.parametrize("arrays", [["left", "right"], ["left"]])
+def test_searching_reads_half_the_views_in_turn(fixed_one, arrays):
+    """Nothing tracked after a full pass, 10 or 5 views: each frame set runs the whole frame of
+    the views v with (k + v) even and leaves the others encoded; once a tool is tracked, windows."""
     from appliance.sim.rigs import sim_rig
 
-    rig10 = sim_rig(["left", "right"])
-    st = GuidedStage(Detector(fixed_one, window_hw=(256, 320)), rig10, full_every=4, staggered=True)
-    st.detect_frameset(_encoded_frameset(0, 10))          # k = 1: full
+    rig = sim_rig(arrays)
+    V = len(rig)
+    st = GuidedStage(Detector(fixed_one, window_hw=(256, 320)), rig, full_every=4, staggered=True)
+    st.detect_frameset(_encoded_frameset(0, V))           # k = 1: full
     for k in (2, 3):
         st.observe(_rec([]))                              # nothing found
-        fs = _encoded_frameset(k, 10)
+        fs = _encoded_frameset(k, V)
         out = st.detect_frameset(fs)
-        assert [f.decoded for f in fs.frames] == [(k + v) % 2 == 0 for v in range(10)]
-        assert [sum(d.cls == 0 for d in o) for o in out] == [int((k + v) % 2 == 0) for v in range(10)]
+        assert [f.decoded for f in fs.frames] == [(k + v) % 2 == 0 for v in range(V)]
+        assert [sum(d.cls == 0 for d in o) for o in out] == [int((k + v) % 2 == 0) for v in range(V)]
     assert (st.full_passes, st.search_passes, st.window_passes) == (1, 2, 0)
-    _track_at_head(st, rig10)
-    st.detect_frameset(_encoded_frameset(4, 10))
+    _track_at_head(st, rig)
+    st.detect_frameset(_encoded_frameset(4, V))
     assert (st.full_passes, st.search_passes, st.window_passes) == (1, 2, 1)
 
 
