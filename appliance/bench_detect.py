@@ -162,6 +162,93 @@ def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int
     return result
 
 
+def bench_guided(cfg, sets: int = 300, block: int = 30, stock: bool = True) -> dict:
+    """The config's detect stage as the daemon runs it (tracker-guided, the head model, the
+    reconstruction and tracker placing its windows; those two not timed) on the fake array's
+    clip, frame set after frame set, against the stock predictor on the same frame sets, in
+    alternating blocks. Mean and median per frame set: the guided cost varies from one frame
+    set to the next (a full pass, windows, the head model alone), so the mean is what a
+    sustained rate sees."""
+    import cv2
+
+    from .reconstruct import Reconstructor
+    from .runtime import build_detector, build_rig, render_clip
+    from .track import Tracker
+
+    clip = render_clip(cfg, frames=sets)
+    rig = build_rig(cfg)
+    frames = [[cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in fs] for fs in clip.jpegs[:sets]]
+    stage = build_detector(cfg.model_copy(update={"detector": cfg.detector.model_copy(update={"type": "onnx"})}),
+                           clip, rig)
+    rec, tracker = Reconstructor.from_config(rig, cfg), Tracker.from_config(cfg)
+    det = getattr(stage, "detector", None)
+    runs: dict = {}
+    out: dict = {"views": len(rig), "sets": len(frames), "stage": type(stage).__name__}
+    if stock:
+        fn, why = _stock(cfg.resolve(cfg.detector.model), frames[0], tuple(det.input_hw) if det else (256, 320),
+                         cfg.detector.conf_threshold, cfg.detector.iou_threshold)
+        if fn:
+            runs["stock"] = fn
+        else:
+            out["stock"] = why
+
+    class _Set:
+        def __init__(self, ims):
+            self.images = lambda: ims
+
+    def guided(i):
+        dets = stage.detect_frameset(_Set(frames[i]))
+        return dets
+
+    for i in range(min(10, len(frames))):   # warm both up; then start the clip from its first frame set again
+        for fn in runs.values():
+            fn(frames[i])
+    times: dict[str, list[float]] = {"guided": [], **{k: [] for k in runs}}
+    cpu: dict[str, list[float]] = {k: [] for k in times}
+    for start in range(0, len(frames), block):
+        idx = range(start, min(start + block, len(frames)))
+        time.sleep(0.2)
+        for i in idx:
+            c0, t0 = time.process_time(), time.perf_counter()
+            dets = guided(i)
+            times["guided"].append((time.perf_counter() - t0) * 1e3)
+            cpu["guided"].append((time.process_time() - c0) * 1e3)
+            stage.observe(tracker.update(rec(dets, tracker.priors()), i / clip.fps))
+        for name, fn in runs.items():
+            time.sleep(0.2)
+            for i in idx:
+                c0, t0 = time.process_time(), time.perf_counter()
+                fn(frames[i])
+                times[name].append((time.perf_counter() - t0) * 1e3)
+                cpu[name].append((time.process_time() - c0) * 1e3)
+    for name, ms in times.items():
+        out[name] = _stats(ms, cpu[name])
+    out["passes"] = {k: getattr(stage, a) for k, a in (("full", "full_passes"), ("windows", "window_passes"),
+                                                       ("search", "search_passes"), ("followed", "followed"))
+                     if hasattr(stage, a)}
+    if "stock" in times:
+        out["speedup_mean"] = out["stock"]["mean_ms"] / out["guided"]["mean_ms"]
+        out["speedup_median"] = out["stock"]["median_ms"] / out["guided"]["median_ms"]
+    return out
+
+
+def report_guided(g: dict) -> str:
+    lines = [f"on the fake array's clip ({g['sets']} frame sets of {g['views']} views, tracked; {g['stage']}):",
+             f"{'':<14}{'mean':>9}{'median':>9}{'p99':>9}  ms per frame set"]
+    for name in ("guided", "stock"):
+        v = g.get(name)
+        if isinstance(v, dict):
+            lines.append(f"{name:<14}{v['mean_ms']:9.1f}{v['median_ms']:9.1f}{v['p99_ms']:9.1f}")
+        elif isinstance(v, str):
+            lines.append(f"{name:<14}{v}")
+    if g.get("passes"):
+        lines.append("guided passes: " + ", ".join(f"{k} {v}" for k, v in g["passes"].items()))
+    if "speedup_mean" in g:
+        lines.append(f"guided is {g['speedup_mean']:.2f}x faster than the stock predictor on average "
+                     f"({g['speedup_median']:.2f}x by the median)")
+    return "\n".join(lines)
+
+
 def report(r: dict) -> str:
     lines = [f"detector bench: {r['views']} views of {r['frame'][1]}x{r['frame'][0]} -> input "
              f"{r['input'][0]}x{r['input'][1]}, {r['provider']}, {r['threads']} threads, "
@@ -199,6 +286,9 @@ def cmd_bench_detector(args) -> int:
               head_model=cfg.resolve(cfg.detector.head_model) if cfg.detector.head_model else None,
               input_hw=tuple(cfg.detector.input) or None)
     print(report(r))
+    if args.clip:
+        r["clip"] = bench_guided(cfg, sets=args.sets, stock=not args.no_stock)
+        print(report_guided(r["clip"]))
     if args.out:
         Path(args.out).write_text(json.dumps(r, indent=1) + "\n")
         print(f"wrote {args.out}")
@@ -219,5 +309,8 @@ def register(sub) -> None:
     p.add_argument("--threads", type=int, default=0, help="intra-op threads (default: detector.threads)")
     p.add_argument("--no-stock", action="store_true", help="leave out Ultralytics' predictor")
     p.add_argument("--ablation", action="store_true", help="also a square input and one call per view")
+    p.add_argument("--clip", action="store_true",
+                   help="also the config's tracker-guided detect stage on the fake array's clip, against the "
+                        "stock predictor on the same frame sets")
     p.add_argument("--out", default="", help="also write the numbers as JSON")
     p.set_defaults(func=cmd_bench_detector)

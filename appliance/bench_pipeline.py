@@ -8,6 +8,7 @@ memory, sampled once a second (``--duration 600`` for the 10-minute soak).
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import socket
 import threading
@@ -89,10 +90,12 @@ print(json.dumps(got), flush=True)
 
 
 def bench_one(config: Path, duration_s: float, detector: str, fps: float | None) -> dict:
+    from .daemon import limit_malloc_arenas
     from .pipeline import Pipeline
     from .publish import Publisher
     from .runtime import render_clip
 
+    limit_malloc_arenas()      # as `appliance run` does
     cfg = load_config(config)
     port = _free_port()
     upd = {"zenoh": cfg.zenoh.model_copy(update={"listen": [f"tcp/127.0.0.1:{port}"], "connect": []}),
@@ -140,7 +143,9 @@ def bench_one(config: Path, duration_s: float, detector: str, fps: float | None)
             "detector_passes": snap.get("detector_passes", {}),
             "received": got, "rss_mb": {"first": rss[0] if rss else None, "max": max(rss) if rss else None,
                                         "last": rss[-1] if rss else None,
-                                        "growth_second_half": (rss[-1] - rss[half]) if len(rss) > 2 else None},
+                                        "growth_second_half": (rss[-1] - rss[half]) if len(rss) > 2 else None,
+                                        # one sample every 30 s: a slow climb and a plateau look alike in the ends
+                                        "every_30s": [round(x, 1) for x in rss[::30]]},
             "cpu": _cpu(cpu0, wall0, last, names),
             "errors": pipe.errors[:5]}
 
@@ -166,8 +171,12 @@ def format_result(r: dict) -> str:
 def cmd_bench_pipeline(args) -> int:
     configs = args.config or [str(REPO / "config" / "box-5cam.toml"), str(REPO / "config" / "box-10cam.toml")]
     results = []
+    # each config in a fresh process: a second pipeline in the same one would count what the
+    # first left behind in its resident size (10 views after 5 read 429 MB, alone 345-353)
+    ctx = multiprocessing.get_context("spawn")
     for c in configs:
-        r = bench_one(Path(c), args.duration, args.detector, args.fps)
+        with ctx.Pool(1) as pool:
+            r = pool.apply(bench_one, (Path(c), args.duration, args.detector, args.fps))
         print(format_result(r), flush=True)
         results.append(r)
     if args.out:

@@ -7,6 +7,7 @@ with the live rate once a second, STOPPING=1 on SIGTERM/SIGINT, then a clean exi
 """
 from __future__ import annotations
 
+import ctypes
 import logging
 import signal
 import sys
@@ -19,8 +20,20 @@ from .notify import Notifier, Watchdog
 log = logging.getLogger("appliance.daemon")
 
 
+def limit_malloc_arenas(n: int = 2) -> None:
+    """At most ``n`` glibc malloc arenas, set before the pipeline's threads start. By default
+    each thread that allocates gets its own arena, and frames decoded in the decode pool are
+    freed by the detect thread: the 10-view soak's resident size kept creeping (+2.0 MB over
+    its second 5 minutes; with 2 arenas +0.34 MB, at the same rate). Not glibc: nothing."""
+    try:
+        ctypes.CDLL("libc.so.6").mallopt(-8, int(n))   # M_ARENA_MAX
+    except (OSError, AttributeError):
+        pass
+
+
 def run(cfg: ApplianceConfig, duration_s: float | None = None, quiet: bool = False,
         publish: bool = True) -> int:
+    limit_malloc_arenas()
     setup_logging()
     notifier = Notifier()
     watchdog = Watchdog(notifier)

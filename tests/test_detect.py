@@ -473,3 +473,18 @@ def test_real_model_in_chunks_equals_one_batch(real, real_model):
             assert [d.cls for d in a_view] == [d.cls for d in b_view]
             for x, y in zip(a_view, b_view):
                 np.testing.assert_allclose(x.keypoints, y.keypoints, atol=0.05)
+
+
+def test_bench_detector_clip_runs_the_configs_guided_stage():
+    """bench detector --clip: the shipped config's tracker-guided stage over the fake clip, frame
+    set after frame set (the stock predictor left out here)."""
+    from appliance.bench_detect import bench_guided, report_guided
+    from appliance.config import load_config
+
+    if not SHIPPED.is_file():
+        pytest.skip(f"no shipped model at {SHIPPED}")
+    g = bench_guided(load_config(None), sets=6, block=3, stock=False)
+    assert g["stage"] == "GuidedStage" and g["views"] == 5 and g["sets"] == 6
+    assert g["guided"]["n"] == 6 and g["guided"]["mean_ms"] > 0
+    assert g["passes"]["full"] >= 1 and sum(g["passes"].values()) >= 6
+    assert "on the fake array's clip (6 frame sets of 5 views" in report_guided(g)
