@@ -95,7 +95,8 @@ def build_source(cfg: ApplianceConfig, clip: Clip | None = None, realtime: bool 
         src = FakeTrocarArray(clip.cameras, clip.jpegs, fps=f.fps, synced=f.synced,
                               clock_offset_ns={k: int(v * 1e6) for k, v in f.clock_offset_ms.items()},
                               jitter_ns=int(f.jitter_ms * 1e6), drop_rate=f.drop_rate, seed=f.seed,
-                              realtime=realtime, size=(cfg.sim.width, cfg.sim.height))
+                              realtime=realtime, size=(cfg.sim.width, cfg.sim.height),
+                              bounce=f.replay == "bounce")
         return src, clip
     if kind == "replay":
         from drivers.replay import ReplaySource
@@ -138,21 +139,25 @@ def build_v4l2(cfg: ApplianceConfig):
 
 
 class OracleStage:
-    """The oracle detector bound to a fake clip: frame set n -> truth n % len(clip)."""
+    """The oracle detector bound to a fake clip: frame set n -> the truth of the clip frame the
+    fake array shows for it (``drivers.fake.clip_frame``)."""
 
     provider = "oracle"
 
-    def __init__(self, clip: Clip, noise_px: float = 0.0, seed: int = 0):
+    def __init__(self, clip: Clip, noise_px: float = 0.0, seed: int = 0, bounce: bool = True):
         from .oracle import OracleDetector
 
         self.clip = clip
+        self.bounce = bounce            # as the fake array replays it (source.fake.replay)
         self.oracle = OracleDetector(noise_px, seed)
 
     def read(self, fs) -> list:
         return fs.images()
 
     def detect_frameset(self, fs) -> list[list]:
-        truth = self.clip.truths[fs.sequence % len(self.clip.truths)]
+        from drivers.fake import clip_frame
+
+        truth = self.clip.truths[clip_frame(fs.sequence, len(self.clip.truths), self.bounce)]
         return self.oracle.detect_truth(truth, [f is not None for f in fs.frames])
 
     def observe(self, rec) -> None:
@@ -186,7 +191,7 @@ def build_detector(cfg: ApplianceConfig, clip: Clip | None = None, rig: Rig | No
         if clip is None:
             raise ConfigError("detector.type = \"oracle\" needs source.type = \"fake\" (it reads the "
                               "simulator's ground truth)")
-        return OracleStage(clip)
+        return OracleStage(clip, bounce=cfg.source.fake.replay == "bounce")
     from .detect import Detector
 
     det = Detector.from_config(cfg.detector, cfg.resolve, frame_hw=_frame_hw(cfg))

@@ -4,7 +4,8 @@ The clip (JPEG bytes per view, so a long clip stays small in memory) is made by
 the caller — the appliance renders it with its simulator — and looped. Like a
 real array it has per-camera clock offsets, timestamp jitter, dropped frames and
 a hardware-synced mode in which every view shares one exposure time.
-Frame set ``sequence`` n shows clip frame ``n % len(clip)``.
+Frame set ``sequence`` n shows clip frame ``clip_frame(n, len(clip), bounce)``: wrapped
+(n % len(clip)), or played forward and back so that the tools never jump.
 """
 from __future__ import annotations
 
@@ -17,13 +18,22 @@ import numpy as np
 from .source import CameraInfo, EncodedFrame, Frame, FrameSet, SourceError
 
 
+def clip_frame(seq: int, n: int, bounce: bool = False) -> int:
+    """The clip frame that frame set ``seq`` shows, of ``n``: 0, 1, ..., n-1, 0, ... wrapped, or
+    0, 1, ..., n-1, n-2, ..., 1, 0, 1, ... bounced."""
+    if not bounce or n < 2:
+        return seq % n
+    k = seq % (2 * n - 2)
+    return k if k < n else 2 * n - 2 - k
+
+
 class FakeTrocarArray:
     """CameraSource over a clip: clip[i][v] is the JPEG (bytes) or BGR image of view v."""
 
     def __init__(self, cameras: Sequence[str], clip: Sequence[Sequence[bytes | np.ndarray]],
                  fps: float = 30.0, synced: bool = True, clock_offset_ns: dict[str, int] | None = None,
                  jitter_ns: int = 0, drop_rate: float = 0.0, seed: int = 0, realtime: bool = True,
-                 size: tuple[int, int] = (640, 480), stalled: Sequence[str] = ()):
+                 size: tuple[int, int] = (640, 480), stalled: Sequence[str] = (), bounce: bool = False):
         if not clip:
             raise SourceError("fake array: the clip is empty; render at least one frame set")
         if any(len(fs) != len(cameras) for fs in clip):
@@ -39,6 +49,7 @@ class FakeTrocarArray:
         self.realtime = realtime
         self.size = size
         self.stalled = set(stalled)  # cameras that deliver nothing (a dead view), settable live
+        self.bounce = bool(bounce)
         self._rng = np.random.default_rng(seed)
         self._seq = 0
         self._t0: int | None = None
@@ -76,7 +87,7 @@ class FakeTrocarArray:
             self._seq = seq + 1
             if not self.realtime:
                 due = max(due, time.monotonic_ns())
-            views = self.clip[seq % len(self.clip)]
+            views = self.clip[clip_frame(seq, len(self.clip), self.bounce)]
             frames, stamps = [], []
             for v, cam in enumerate(self.cameras):
                 if cam in self.stalled or (self.drop_rate and self._rng.random() < self.drop_rate):

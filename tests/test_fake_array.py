@@ -89,3 +89,18 @@ def test_frames_stay_encoded_until_used_and_bad_bytes_refuse_one_view():
     ims = b.images()
     assert ims[2] is None and int(ims[1][0, 0, 0]) == 11
     assert "JPEG" in repr(b.frames[0]) and b.frames[0].camera == "c0"
+
+
+def test_bounce_plays_the_clip_forward_and_back():
+    """replay = "bounce": clip frames 0 1 2 3 2 1 0 1 ..., so a tool never jumps from the clip's
+    last frame to its first; the oracle maps frame sets to truth through the same clip_frame."""
+    from drivers.fake import clip_frame
+
+    src = FakeTrocarArray(CAMS, _clip(), fps=200, bounce=True)
+    src.open()
+    shown = [int(src.read().frames[0].image[0, 0, 0]) // 10 for _ in range(9)]
+    src.close()
+    assert shown == [0, 1, 2, 3, 2, 1, 0, 1, 2]
+    assert [clip_frame(s, 4, True) for s in range(9)] == shown
+    assert [clip_frame(s, 4) for s in range(6)] == [0, 1, 2, 3, 0, 1]
+    assert [clip_frame(s, 1, True) for s in range(3)] == [0, 0, 0]

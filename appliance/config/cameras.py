@@ -14,6 +14,10 @@ class FakeSource(Strict):
 
     fps: float = Field(30.0, gt=0, le=240)
     clip_frames: int = Field(90, ge=1, le=3000, description="frame sets rendered ahead and looped")
+    # "bounce": the clip plays forward, then back, so a tool moves on as a hand would; "wrap":
+    # from its last frame back to its first, where the tool jumps (the tracker loses it and every
+    # view has a full pass: at 20 frame sets/s with the 90-frame clip, every 3 s)
+    replay: Literal["bounce", "wrap"] = "bounce"
     synced: bool = True                   # hardware-synced: all views share one exposure time
     clock_offset_ms: dict[str, float] = {}  # per camera, added to its timestamps
     jitter_ms: float = Field(0.0, ge=0)
