@@ -115,6 +115,16 @@ def bench_one(config: Path, duration_s: float, detector: str, fps: float | None)
                                 f"{cfg.zenoh.prefix}/{cfg.box}/**"],
                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     rss, names, last = [], {}, {}
+    # the published poses against the clip's truth, at the rate the loop really runs (it skips
+    # the frame sets it cannot take): what a display sees
+    from drivers.fake import clip_frame
+
+    from .eval_reconstruction import pose_errors, pose_medians, score_poses
+
+    err = pose_errors()
+    bounce = cfg.source.fake.replay == "bounce"
+    pipe.on_processed = lambda p: score_poses(
+        p.rec, clip.truths[clip_frame(p.fs.sequence, len(clip.truths), bounce)], err)
 
     def on_second(_stats):
         rss.append(rss_mb())
@@ -147,7 +157,15 @@ def bench_one(config: Path, duration_s: float, detector: str, fps: float | None)
                                         # one sample every 30 s: a slow climb and a plateau look alike in the ends
                                         "every_30s": [round(x, 1) for x in rss[::30]]},
             "cpu": _cpu(cpu0, wall0, last, names),
+            "accuracy": pose_medians(err),
             "errors": pipe.errors[:5]}
+
+
+def _accuracy_line(a: dict | None) -> str:
+    if not a or not a.get("tool_poses"):
+        return ""
+    return (f"    published poses against the truth ({a['tool_poses']}), median: wrist {a['wrist_median']:.2f} mm, "
+            f"jaws {a['jaw_median']:.2f} mm, shaft {a['shaft_deg_median'] or float('nan'):.2f} deg\n")
 
 
 def format_result(r: dict) -> str:
@@ -163,6 +181,7 @@ def format_result(r: dict) -> str:
             + "\n"
             f"    display received {r['received']['views']} views, {r['received']['poses']} poses; "
             f"RSS {r['rss_mb']['first']:.0f} -> {r['rss_mb']['last']:.0f} MB (max {r['rss_mb']['max']:.0f})\n"
+            + _accuracy_line(r.get("accuracy")) +
             f"    CPU {r['cpu']['core_ms_per_frame_set']:.1f} core-ms a frame set, {r['cpu']['cores_busy']:.2f} of "
             f"{r['cpu']['cores']} cores busy; by thread: "
             + ", ".join(f"{k} {v:.1f}" for k, v in r["cpu"]["by_thread"].items()))

@@ -159,25 +159,38 @@ def _published(cfg, rig, clip, dets: dict, views) -> dict:
     sub = rig.subset([rig.names[v] for v in views])
     rec = Reconstructor.from_config(sub, cfg)
     tracker = Tracker.from_config(cfg)
-    err = {"wrist": [], "jaw": [], "shaft_deg": [], "jaw_angle_deg": []}
+    err = pose_errors()
     for i in sorted(dets):
         out = tracker.update(rec([dets[i][v] for v in views], tracker.priors()), i / clip.fps)
-        truth = clip.truths[i]
-        for t in out.tools:
-            k = t.keypoints_mm
-            if t.held or not np.isfinite(k[2]).all() or not len(truth.keypoints_3d):
-                continue
-            j = int(np.argmin(np.linalg.norm(truth.keypoints_3d[:, 2] - k[2], axis=1)))
-            g = truth.keypoints_3d[j]
-            err["wrist"].append(np.linalg.norm(k[2] - g[2]))
-            jaw = min(np.linalg.norm(k[[0, 1]] - g[[0, 1]], axis=1).max(),
-                      np.linalg.norm(k[[1, 0]] - g[[0, 1]], axis=1).max())
-            err["jaw"].append(jaw)
-            if np.isfinite(t.shaft_dir).all():
-                err["shaft_deg"].append(_axis_deg(t.shaft_dir, truth.shaft_axis[j]))
-            if np.isfinite(t.jaw_angle_deg):
-                err["jaw_angle_deg"].append(abs(t.jaw_angle_deg - truth.opening_deg[j]))
-    out = {"views": len(views), "tool_poses": len(err["wrist"])}
+        score_poses(out, clip.truths[i], err)
+    return {"views": len(views), **pose_medians(err)}
+
+
+def pose_errors() -> dict[str, list[float]]:
+    return {"wrist": [], "jaw": [], "shaft_deg": [], "jaw_angle_deg": []}
+
+
+def score_poses(rec, truth, err: dict[str, list[float]]) -> None:
+    """Append each published (not held) tool's errors against the nearest true tool: wrist mm,
+    jaw mm (the worse tip, in the better order), shaft and jaw-angle degrees."""
+    for t in rec.tools:
+        k = t.keypoints_mm
+        if t.held or not np.isfinite(k[2]).all() or not len(truth.keypoints_3d):
+            continue
+        j = int(np.argmin(np.linalg.norm(truth.keypoints_3d[:, 2] - k[2], axis=1)))
+        g = truth.keypoints_3d[j]
+        err["wrist"].append(np.linalg.norm(k[2] - g[2]))
+        jaw = min(np.linalg.norm(k[[0, 1]] - g[[0, 1]], axis=1).max(),
+                  np.linalg.norm(k[[1, 0]] - g[[0, 1]], axis=1).max())
+        err["jaw"].append(jaw)
+        if np.isfinite(t.shaft_dir).all():
+            err["shaft_deg"].append(_axis_deg(t.shaft_dir, truth.shaft_axis[j]))
+        if np.isfinite(t.jaw_angle_deg):
+            err["jaw_angle_deg"].append(abs(t.jaw_angle_deg - truth.opening_deg[j]))
+
+
+def pose_medians(err: dict[str, list[float]]) -> dict:
+    out: dict = {"tool_poses": len(err["wrist"])}
     for k_, v in err.items():
         v = np.asarray(v, float)
         out[f"{k_}_median"] = float(np.median(v)) if v.size else None

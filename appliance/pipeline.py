@@ -78,6 +78,7 @@ class Pipeline:
         self.novel: NovelViews | None = None
         self._viewpoint_updates: list = []
         self.errors: list[str] = []
+        self.on_processed = None        # called with each Processed on the main thread (bench, tools)
 
     # -- acquire ---------------------------------------------------------------
     def _acquire(self) -> None:
@@ -184,7 +185,8 @@ class Pipeline:
         snap = self.stats.snapshot(self.cfg.box, getattr(self.detector, "provider", ""))
         passes = {name: getattr(self.detector, attr) for name, attr in
                   (("full", "full_passes"), ("windows", "window_passes"), ("search", "search_passes"),
-                   ("views_skipped", "views_skipped")) if hasattr(self.detector, attr)}
+                   ("views_skipped", "views_skipped"), ("followed", "followed"))
+                  if hasattr(self.detector, attr)}
         model = getattr(self.detector, "detector", None)
         if getattr(model, "head", None) is not None:       # graspers the head model re-read
             passes["head_refined"] = model.head_refined
@@ -205,7 +207,10 @@ class Pipeline:
                 fs = self.frames.get(timeout=0.2)
                 if fs is not None:
                     try:
-                        if self.scenes.put(self.step(fs)):
+                        done = self.step(fs)
+                        if self.on_processed is not None:
+                            self.on_processed(done)
+                        if self.scenes.put(done):
                             with self.stats.lock:
                                 self.stats.dropped += 1
                     except Exception as exc:
