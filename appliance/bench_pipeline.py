@@ -150,7 +150,7 @@ def bench_one(config: Path, duration_s: float, detector: str, fps: float | None)
             "frames_in": snap["frames_in"], "frames_processed": snap["frames_processed"],
             "frames_dropped": snap["frames_dropped"], "deadline_misses": snap["deadline_misses"],
             "degrade_level_end": snap["degrade_level"], "latency_ms": snap["latency"], "stages_ms": snap["stages"],
-            "detector_passes": snap.get("detector_passes", {}),
+            "detector_passes": snap.get("detector_passes", {}), "caught_next": pipe.caught_next,
             "received": got, "rss_mb": {"first": rss[0] if rss else None, "max": max(rss) if rss else None,
                                         "last": rss[-1] if rss else None,
                                         "growth_second_half": (rss[-1] - rss[half]) if len(rss) > 2 else None,
@@ -172,7 +172,8 @@ def format_result(r: dict) -> str:
     st = "  ".join(f"{k} {v['median_ms']:.1f}/{v['p99_ms']:.1f}" for k, v in r["stages_ms"].items())
     return (f"{r['views']:>2} views ({r['detector']}): {r['fps']:.1f} frame sets/s of {r['source_fps']:.0f} offered, "
             f"latency capture->publish median {r['latency_ms']['median_ms']:.1f} ms p99 {r['latency_ms']['p99_ms']:.1f} ms, "
-            f"dropped {r['frames_dropped']}, over budget {r['deadline_misses']}, degrade level {r['degrade_level_end']}\n"
+            f"dropped {r['frames_dropped']} (waited for the next {r.get('caught_next', 0)}), over budget "
+            f"{r['deadline_misses']}, degrade level {r['degrade_level_end']}\n"
             f"    stage ms median/p99: {st}"
             + (f" (detect passes: full {r['detector_passes'].get('full', 0)}, windows "
                f"{r['detector_passes']['windows']}; views read per frame set "

@@ -6,10 +6,13 @@ frame sets (counted) instead of falling behind:
 
     acquire thread:  source.read()                         -> frames mailbox
     main thread:     decode -> detect -> reconstruct -> track -> publish pose -> scene mailbox
+                     (a frame set that waited nearly a frame interval gives way to the next:
+                     pipeline.catch_next_ms)
     render thread:   render viewpoints (degrading when late) -> JPEG -> publish views
 """
 from __future__ import annotations
 
+import collections
 import logging
 import threading
 import time
@@ -79,6 +82,10 @@ class Pipeline:
         self._viewpoint_updates: list = []
         self.errors: list[str] = []
         self.on_processed = None        # called with each Processed on the main thread (bench, tools)
+        self._gaps: collections.deque[int] = collections.deque(maxlen=15)   # ns between arrivals
+        self._arrived_ns = 0
+        self.period_ns = 0              # the median time between frame sets arriving
+        self.caught_next = 0            # times the main thread waited for the next frame set
 
     # -- acquire ---------------------------------------------------------------
     def _acquire(self) -> None:
@@ -100,7 +107,12 @@ class Pipeline:
                 self.stats.frames_in += 1
                 for cam in fs.missing:
                     self.stats.views_missing[cam] = self.stats.views_missing.get(cam, 0) + 1
-            if self.frames.put(fs):
+            now = time.monotonic_ns()
+            if self._arrived_ns:
+                self._gaps.append(now - self._arrived_ns)
+                self.period_ns = int(sorted(self._gaps)[len(self._gaps) // 2])
+            self._arrived_ns = now
+            if self.frames.put((fs, now)):
                 with self.stats.lock:
                     self.stats.dropped += 1
 
@@ -192,6 +204,25 @@ class Pipeline:
             passes["head_refined"] = model.head_refined
         return StatsMessage(**snap, detector_passes=passes)
 
+    def _next_frameset(self):
+        """The newest frame set; or, if it has waited so long that the next is due within
+        ``pipeline.catch_next_ms``, the next one (the older counted as dropped)."""
+        item = self.frames.get(timeout=0.2)
+        if item is None:
+            return None
+        fs, arrived = item
+        catch_ms = self.cfg.pipeline.catch_next_ms
+        if catch_ms > 0 and self.period_ns:
+            left_ms = (arrived + self.period_ns - time.monotonic_ns()) / 1e6
+            if 0 < left_ms <= catch_ms:
+                newer = self.frames.get(timeout=(left_ms + 2.0) / 1e3)
+                if newer is not None:
+                    with self.stats.lock:
+                        self.stats.dropped += 1
+                    self.caught_next += 1
+                    fs = newer[0]
+        return fs
+
     # -- the loop ----------------------------------------------------------------
     def run(self, duration_s: float | None = None, on_second=None) -> None:
         """Run until ``stop`` is set or ``duration_s`` passes; on_second(stats) once a second."""
@@ -204,7 +235,7 @@ class Pipeline:
         next_tick = time.monotonic() + self.cfg.pipeline.stats_interval_s
         try:
             while not self.stop.is_set() and (end is None or time.monotonic() < end):
-                fs = self.frames.get(timeout=0.2)
+                fs = self._next_frameset()
                 if fs is not None:
                     try:
                         done = self.step(fs)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from appliance.config import parse_config
+from drivers.fake import clip_frame
 from appliance.pipeline import Pipeline
 from appliance.runtime import render_clip
 from appliance.schema import ControlMessage
@@ -45,7 +46,7 @@ def test_frames_flow_and_poses_match_truth(cfg, clip):
     # the published wrist is where the simulator put it (oracle, exact rig; One-Euro lag aside)
     errs = []
     for m in seen:
-        truth = clip.truths[m.seq % len(clip.truths)]
+        truth = clip.truths[clip_frame(m.seq, len(clip.truths), bounce=True)]   # replay = "bounce"
         for t in m.tools:
             if t.keypoints_mm[2] is not None and not t.held:
                 errs.append(np.linalg.norm(np.array(t.keypoints_mm[2]) - truth.keypoints_3d[0, 2]))
@@ -146,3 +147,26 @@ def test_bench_cpu_share_splits_core_ms_by_thread():
     assert got == {"core_ms_per_frame_set": 32.0, "by_thread": {"MainThread": 20.0, "other": 2.0, "render": 10.0}}
     import threading
     assert threading.get_native_id() in thread_cpu_s()
+
+
+def test_a_frame_set_that_waited_long_gives_way_to_the_next(cfg, clip):
+    """catch_next_ms: the newest frame set arrived most of a frame interval ago, so the main
+    thread waits for the next one, takes it and counts the older as dropped; one that is
+    fresh, or with catch_next_ms 0, is taken at once."""
+    import threading
+
+    p = Pipeline(cfg.model_copy(update={"pipeline": cfg.pipeline.model_copy(update={"catch_next_ms": 20.0})}),
+                 clip=clip)
+    p.period_ns = 50_000_000                                   # frame sets every 50 ms
+    now = time.monotonic_ns()
+    p.frames.put(("old", now - 40_000_000))                    # next due in 10 ms: wait for it
+    threading.Timer(0.005, lambda: p.frames.put(("new", time.monotonic_ns()))).start()
+    assert p._next_frameset() == "new"
+    assert (p.caught_next, p.stats.dropped) == (1, 1)
+    p.frames.put(("fresh", time.monotonic_ns()))               # next due in 50 ms: take this one
+    assert p._next_frameset() == "fresh" and p.caught_next == 1
+    off = Pipeline(cfg, clip=clip)
+    off.cfg = cfg.model_copy(update={"pipeline": cfg.pipeline.model_copy(update={"catch_next_ms": 0.0})})
+    off.period_ns = 50_000_000
+    off.frames.put(("old", time.monotonic_ns() - 40_000_000))
+    assert off._next_frameset() == "old" and off.caught_next == 0

@@ -137,5 +137,11 @@ class Zenoh(Strict):
 
 class Pipeline(Strict):
     budget_ms: float = Field(33.3, gt=0)
+    # when the newest frame set has waited so long that the next one is due within this many ms,
+    # the main thread waits for the next one instead (the older is dropped as stale): a frame set
+    # that waited most of a frame interval is what makes the latency's tail. 0: never wait.
+    # bench pipeline, 5 views, one run: 0 ms 20.2 frame sets/s, latency 78.7 / 105.2 ms; 6 ms
+    # 19.9/s, 72.8 / 98.5 ms; 10 ms 19.9/s, 67.9 / 94.0 ms
+    catch_next_ms: float = Field(10.0, ge=0, le=100)
     stats_interval_s: float = Field(1.0, gt=0)
     warmup_frames: int = Field(10, ge=0)
