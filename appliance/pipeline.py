@@ -86,6 +86,7 @@ class Pipeline:
         self._arrived_ns = 0
         self.period_ns = 0              # the median time between frame sets arriving
         self.caught_next = 0            # times the main thread waited for the next frame set
+        self.realtime = realtime        # False (a replay as fast as it decodes): never wait for one
 
     # -- acquire ---------------------------------------------------------------
     def _acquire(self) -> None:
@@ -212,7 +213,7 @@ class Pipeline:
             return None
         fs, arrived = item
         catch_ms = self.cfg.pipeline.catch_next_ms
-        if catch_ms > 0 and self.period_ns:
+        if catch_ms > 0 and self.period_ns and self.realtime:
             left_ms = (arrived + self.period_ns - time.monotonic_ns()) / 1e6
             if 0 < left_ms <= catch_ms:
                 newer = self.frames.get(timeout=(left_ms + 2.0) / 1e3)

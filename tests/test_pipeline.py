@@ -170,3 +170,8 @@ def test_a_frame_set_that_waited_long_gives_way_to_the_next(cfg, clip):
     off.period_ns = 50_000_000
     off.frames.put(("old", time.monotonic_ns() - 40_000_000))
     assert off._next_frameset() == "old" and off.caught_next == 0
+    # a replay as fast as it decodes is not a camera's cadence: never wait there
+    fast = Pipeline(p.cfg, clip=clip, realtime=False)
+    fast.period_ns = 50_000_000
+    fast.frames.put(("old", time.monotonic_ns() - 40_000_000))
+    assert fast._next_frameset() == "old" and fast.caught_next == 0
