@@ -17,6 +17,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from .config import REPO, load_config
 
 
@@ -49,6 +51,25 @@ def cpu_share(before: dict[int, float], after: dict[int, float], names: dict[int
         by[name] = by.get(name, 0.0) + s - before.get(tid, 0.0)
     per = {k: round(1e3 * v / max(frames, 1), 1) for k, v in sorted(by.items()) if v * 1e3 >= 0.05 * max(frames, 1)}
     return {"core_ms_per_frame_set": round(sum(by.values()) * 1e3 / max(frames, 1), 1), "by_thread": per}
+
+
+class _Column:
+    """A float column of fixed capacity, filled by ``append`` (later values past it are dropped)."""
+
+    def __init__(self, cap: int):
+        self._a = np.full(cap, np.nan)
+        self._n = 0
+
+    def append(self, x: float) -> None:
+        if self._n < len(self._a):
+            self._a[self._n] = x
+            self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __array__(self, dtype=None, copy=None):
+        return self._a[:self._n] if dtype is None else self._a[:self._n].astype(dtype)
 
 
 def _cpu(cpu0: dict[int, float], wall0: float, last: dict, names: dict[int, str]) -> dict:
@@ -121,7 +142,10 @@ def bench_one(config: Path, duration_s: float, detector: str, fps: float | None)
 
     from .eval_reconstruction import pose_errors, pose_medians, score_poses
 
-    err = pose_errors()
+    # preallocated and touched now: growing lists (12 500 poses, four floats each, in a 5-view
+    # soak) read as 3 MB of the daemon's own growth
+    cap = int(duration_s * cfg.source.fake.fps * (cfg.sim.graspers + 1)) + 64
+    err = {k: _Column(cap) for k in pose_errors()}
     bounce = cfg.source.fake.replay == "bounce"
     pipe.on_processed = lambda p: score_poses(
         p.rec, clip.truths[clip_frame(p.fs.sequence, len(clip.truths), bounce)], err)
