@@ -84,7 +84,6 @@ class GuidedStage:
         self._heads: list[np.ndarray] = []        # per tool (V, 2) window centres, NaN = not in view
         self._axes: list[np.ndarray] = []         # per tool (V, 2, 2) wrist and shaft px, NaN = unknown
         self._confirmed: list[np.ndarray] = []    # per tool (V,) the last k a pose pass found it there
-        self._placed: list[list[np.ndarray]] = []  # per view the followed wrists' first places
         self._sizes = np.array([c.size for c in rig.cameras], float)   # (V, 2) width, height
 
     # -- the schedule ----------------------------------------------------------------------------
@@ -163,7 +162,7 @@ class GuidedStage:
         for v, r in enumerate(read):      # a view not read keeps its beans, not its graspers
             if not r:
                 out[v] = list(self._beans[v])
-        placed = self._place(images, follow) if follow else None
+        placed, starts = self._place(images, follow) if follow else (None, None)
         if hasattr(self.detector, "refine_heads"):   # the graspers kept, in one head-model call
             both = [o + p for o, p in zip(out, placed)] if placed else out
             self.detector.refine_heads(images, both)
@@ -171,7 +170,7 @@ class GuidedStage:
                 out, placed = [b[:len(o)] for b, o in zip(both, out)], [b[len(o):] for b, o in zip(both, out)]
         if placed:
             radius = self.merge * min(self.detector.window_hw)
-            for v, found in enumerate(self._followed(images, placed)):
+            for v, found in enumerate(self._followed(images, placed, starts)):
                 if found:    # where another tool's window found this one too, that detection wins
                     out[v] = _dedupe_tools(out[v] + found, radius)
         if self.pose_every != 1 and self._heads:
@@ -180,10 +179,11 @@ class GuidedStage:
                 self._force_full = True
         return out
 
-    def _place(self, images, follow: list[tuple[int, int]]) -> list[list[Detection]]:
+    def _place(self, images, follow: list[tuple[int, int]]) -> tuple[list[list[Detection]], list[list[np.ndarray]]]:
         """Per view the graspers of ``follow`` (tool, view) for the head model alone: first where
-        the last frame set's wrist and shaft project, then (this call) where it finds the wrist.
-        Refined once more with the pose model's graspers; see ``_followed``."""
+        the last frame set's wrist and shaft project, then (this call) where it finds the wrist;
+        and per view the wrists they started from. Refined once more with the pose model's
+        graspers; see ``_followed``."""
         out: list[list[Detection]] = [[] for _ in images]
         for t, v in follow:
             if images[v] is not None:
@@ -191,22 +191,23 @@ class GuidedStage:
                 kp = np.array([wrist, wrist, wrist, shaft])
                 box = np.concatenate([wrist, wrist]) + [-40.0, -40.0, 40.0, 40.0]
                 out[v].append(Detection(GRASPER, 0.5, box, kp, np.array([0.0, 0.0, 1.0, 1.0])))
-        self._placed = [[d.keypoints[WRIST] for d in dets] for dets in out]
+        starts = [[d.keypoints[WRIST] for d in dets] for dets in out]
         self.detector.refine_heads(images, out)
-        return out
+        return out, starts
 
-    def _followed(self, images, placed: list[list[Detection]]) -> list[list[Detection]]:
+    def _followed(self, images, placed: list[list[Detection]],
+                  starts: list[list[np.ndarray]]) -> list[list[Detection]]:
         """The followed graspers as detections, their shaft points left out (kpt_conf 0: the
         tracker's, not a measurement); a wrist found far from where the tool was, or off the
         image, is not this tool."""
         reach = self.gate * min(self.detector.window_hw)
         out = []
-        for v, (dets, starts) in enumerate(zip(placed, self._placed)):
+        for v, (dets, start) in enumerate(zip(placed, starts)):
             fh, fw = images[v].shape[:2] if images[v] is not None else (0, 0)
             out.append([dataclasses.replace(d, kpt_conf=np.array([0.9, 0.9, 0.9, 0.0]),
                                             box=np.concatenate([d.keypoints[:3].min(axis=0) - 8,
                                                                 d.keypoints[:3].max(axis=0) + 8]))
-                        for d, p in zip(dets, starts)
+                        for d, p in zip(dets, start)
                         if np.hypot(*(d.keypoints[WRIST] - p)) <= reach
                         and 0 <= d.keypoints[WRIST, 0] < fw and 0 <= d.keypoints[WRIST, 1] < fh])
             self.followed += len(out[v])

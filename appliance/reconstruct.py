@@ -104,7 +104,6 @@ class Reconstructor:
         self.ports = np.asarray(ports, float).reshape(-1, 3)
         self.port_max_deg = port_max_deg
         self.prior_shaft_mm = 30.0              # a tracked tool this near gives its shaft direction
-        self._shaft_priors = np.empty((0, 6))
         self.P = rig.P
         self.reject_px = reject_threshold_px
         self.min_views = min_views
@@ -266,7 +265,7 @@ class Reconstructor:
         total = np.minimum(err, 3 * self.reject_px).sum(axis=0)  # robust to one bad view
         return total[:C] + total[C:]
 
-    def _tool(self, group: dict[int, object]) -> ToolEstimate:
+    def _tool(self, group: dict[int, object], shafts: np.ndarray | None = None) -> ToolEstimate:
         V = len(self.rig)
         uv = np.full((V, 4, 2), np.nan)
         w = np.zeros((V, 4))
@@ -297,7 +296,7 @@ class Reconstructor:
         if not np.isfinite(port).all():
             # fewer than two views saw the shaft, or too few to place it near a port: the port
             # its track came through (a tool does not change trocars while tracked)
-            prior = self._prior_shaft(X[WRIST])
+            prior = self._prior_shaft(X[WRIST], shafts)
             held, held_port = through_port(X[WRIST], prior, self.ports, self.port_max_deg)
             if np.isfinite(held_port).all() or not np.isfinite(u).all():
                 u, port = held, held_port
@@ -324,22 +323,22 @@ class Reconstructor:
             ang = np.nan
         return ToolEstimate(X, used.T.copy(), bpe, u, ang, uv, port_mm=port)
 
-    def _prior_shaft(self, wrist: np.ndarray) -> np.ndarray:
-        """The shaft direction (3,) of the tracked tool whose wrist was nearest ``wrist`` (within
-        the tracker's gate), else NaN: it picks the port, or stands in where there are none."""
-        tracked = self._shaft_priors
-        if not len(tracked) or not np.isfinite(wrist).all():
+    def _prior_shaft(self, wrist: np.ndarray, tracked: np.ndarray | None) -> np.ndarray:
+        """The shaft direction (3,) of the tracked tool (of ``tracked`` (T, 6): wrist, shaft
+        direction; None: no tracker) whose wrist was nearest ``wrist``, within
+        ``prior_shaft_mm``, else NaN: it picks the port, or stands in where there are none."""
+        if tracked is None or not len(tracked) or not np.isfinite(wrist).all():
             return np.full(3, np.nan)
         d = np.linalg.norm(tracked[:, :3] - wrist, axis=1)
         i = int(np.argmin(d))
         return tracked[i, 3:].copy() if d[i] <= self.prior_shaft_mm else np.full(3, np.nan)
 
-    def _tools(self, groups: list[dict[int, object]]) -> list[ToolEstimate]:
+    def _tools(self, groups: list[dict[int, object]], shafts: np.ndarray) -> list[ToolEstimate]:
         """One estimate per group; then groups whose wrists land within ``tool_merge_mm`` are one
         tool split by association (its wrist detections several px apart across 10 views; the
         leftover views, or a second box the model put on it, made a phantom tool) and are solved
         together, keeping the higher-scoring detection of a view both have."""
-        tools = [self._tool(g) for g in groups]
+        tools = [self._tool(g, shafts) for g in groups]
         merged = True
         while merged and len(groups) > 1:
             merged = False
@@ -350,7 +349,7 @@ class Reconstructor:
                     for v in groups[i].keys() & groups[j].keys():
                         both[v] = max(groups[i][v], groups[j][v], key=lambda d: d.score)
                     groups[i] = both
-                    tools[i] = self._tool(groups[i])
+                    tools[i] = self._tool(groups[i], shafts)
                     del groups[j], tools[j]
                     merged = True
                     break
@@ -380,10 +379,10 @@ class Reconstructor:
         per class, last frame's 3D anchors (M, 3) (wrists, bean centres) to match first; "shaft":
         (T, 6) tracked wrists and their shaft directions, for a tool whose shaft too few views saw."""
         priors = priors or {}
-        self._shaft_priors = np.asarray(priors.get("shaft", np.empty((0, 6))), float).reshape(-1, 6)
+        shafts = np.asarray(priors.get("shaft", np.empty((0, 6))), float).reshape(-1, 6)
         if len(detections) != len(self.rig):
             raise ValueError(f"{len(detections)} views of detections for a rig of {len(self.rig)}")
-        tools = tuple(t for t in self._tools(self.associate(detections, GRASPER, priors.get(GRASPER)))
+        tools = tuple(t for t in self._tools(self.associate(detections, GRASPER, priors.get(GRASPER)), shafts)
                       if np.isfinite(t.keypoints_mm[WRIST]).all() or np.isfinite(t.keypoints_mm[:2]).all())
         beans = tuple(b for b in self._beans(self.associate(detections, BEAN, priors.get(BEAN)))
                       if np.isfinite(b.position_mm).all())
