@@ -32,8 +32,8 @@ the frame set's passes will read; ``detect_frameset(fs)`` runs them.
 ``pose_every`` (with a head model): between full passes the pose model's window runs in view
 v only in frame sets k with (k + v) % pose_every == 0 (0: never). In the other views the head
 model alone follows each tracked tool: its crop is placed where the tool's wrist and shaft
-project from the last frame set, once more where the head model then puts the wrist, and its
-wrist and jaw tips are that view's detection (the shaft point, the tracker's own, is not).
+project from the last frame set, once more where the head model then puts the wrist (if that
+is more than ``settle_px`` away), and its wrist and jaw tips are that view's detection (the shaft point, the tracker's own, is not).
 A 96x96 crop costs a fraction of a 160x224 window. The head model cannot say that a tool has
 gone, so it follows a tool only in views where the pose model found it within ``full_every``
 frame sets, never a held one; a tool stays tracked only while the pose model finds it in
@@ -58,11 +58,20 @@ class GuidedStage:
 
     def __init__(self, detector: Detector, rig: Rig, full_every: int, min_views: int = 2,
                  gate: float = 0.3, staggered: bool = False, max_windows: int = 0,
-                 pose_every: int = 1):
+                 pose_every: int = 1, defer_full: bool = False):
         self.staggered = bool(staggered)
         self.pose_every = int(pose_every) if getattr(detector, "head", None) is not None else 1
+        # the staggered whole frames run in observe(), after the pose is out (needs the head model
+        # to follow the tools in those views meanwhile)
+        self.defer_full = bool(defer_full) and self.staggered and self.pose_every != 1
+        self._deferred: tuple[list, list[int]] | None = None   # (images, views) for observe()
         self.shaft_mm = 30.0           # the image's shaft axis: wrist and a point this far up the shaft
         self.followed = 0              # head-model-only detections made
+        # a followed wrist found within this of where its crop was placed is not read again: the
+        # head model was trained on crops 5 px (sigma) off (train_head.py). detect_modes --frames
+        # 300, 5 views, full_every 8: detect 16.0 against 17.2 ms median, jaws 0.88 / wrist
+        # 0.66 mm against 0.93 / 0.66 mm (never again: 15.8 ms, 0.86 / 0.65 mm)
+        self.settle_px = 4.0
         self.max_windows = int(max_windows)   # 0: one per tracked tool in every view it is in
         self.views_skipped = 0
         # view -> (frame set, (n, 2) wrists) of the graspers no tracked tool explained in its whole frame
@@ -114,7 +123,8 @@ class GuidedStage:
             full = [v for v in range(V) if (self._k + v) % self.full_every == 0] if self.staggered else []
             # per tool the views it projects into, in turn from k (each tool from its own offset,
             # so two tools do not skip the same views); the budget taken round-robin over tools
-            cand = [sorted((v for v in range(V) if v not in full and np.isfinite(h[v]).all()),
+            later = self.defer_full       # the whole frame comes after the pose: follow there too
+            cand = [sorted((v for v in range(V) if (later or v not in full) and np.isfinite(h[v]).all()),
                            key=lambda v, t=t: (v - self._k - t * V // 2) % V)
                     for t, h in enumerate(self._heads)]
             jobs = [(t, c[r]) for r in range(V) for t, c in enumerate(cand) if r < len(c)]
@@ -122,7 +132,7 @@ class GuidedStage:
             if self.pose_every != 1:   # the head model alone where the pose model's turn is not
                 follow = [(t, v) for t, v in jobs if not self._pose_turn(v)
                           and np.isfinite(self._axes[t][v]).all()
-                          and self._k - self._confirmed[t][v] < self.full_every]
+                          and self._k - self._confirmed[t][v] < self.full_every + later]
                 jobs = [j for j in jobs if j not in follow]
             if self.max_windows:
                 jobs = jobs[:self.max_windows]
@@ -158,23 +168,32 @@ class GuidedStage:
         else:
             self.search_passes += 1
         self.views_skipped += read.count(False)
+        if self.defer_full and full and self._heads:   # searching needs its whole frames now
+            self._deferred = ([im if v in full else None for v, im in enumerate(images)], full)
+            full = []
         out = self._windows(images, full, jobs)
         for v, r in enumerate(read):      # a view not read keeps its beans, not its graspers
             if not r:
                 out[v] = list(self._beans[v])
         placed, starts = self._place(images, follow) if follow else (None, None)
         if hasattr(self.detector, "refine_heads"):   # the graspers kept, in one head-model call
-            both = [o + p for o, p in zip(out, placed)] if placed else out
+            # a followed wrist that landed within settle_px of where its crop was placed had
+            # its crop where the second would be: only those that moved are read again
+            again = ([[i for i, (d, p) in enumerate(zip(ds, ps)) if np.hypot(*(d.keypoints[WRIST] - p)) > self.settle_px]
+                      for ds, ps in zip(placed, starts)] if placed else [[] for _ in out])
+            both = [o + [placed[v][i] for i in a] for v, (o, a) in enumerate(zip(out, again))]
             self.detector.refine_heads(images, both)
-            if placed:
-                out, placed = [b[:len(o)] for b, o in zip(both, out)], [b[len(o):] for b, o in zip(both, out)]
+            for v, (o, a) in enumerate(zip(out, again)):
+                for i, d in zip(a, both[v][len(o):]):
+                    placed[v][i] = d
+            out = [b[:len(o)] for b, o in zip(both, out)]
         if placed:
             radius = self.merge * min(self.detector.window_hw)
             for v, found in enumerate(self._followed(images, placed, starts)):
                 if found:    # where another tool's window found this one too, that detection wins
                     out[v] = _dedupe_tools(out[v] + found, radius)
         if self.pose_every != 1 and self._heads:
-            recent = [int((c > self._k - self.full_every).sum()) for c in self._confirmed]
+            recent = [int((c > self._k - self.full_every - self.defer_full).sum()) for c in self._confirmed]
             if min(recent) < self.min_views:
                 self._force_full = True
         return out
@@ -223,28 +242,10 @@ class GuidedStage:
         out: list[list[Detection]] = [[] if im is None else list(self._beans[v]) for v, im in enumerate(images)]
         seen = [0] * len(self._heads)
         if full:
-            added = False          # only new unexplained graspers can change what _came_in finds
-            whole = self.detector.detect([im if v in full else None for v, im in enumerate(images)], heads=False)
+            whole, seen = self._whole_frames(images, full)
             for v in full:
-                if images[v] is None:
-                    continue
-                out[v] = whole[v]
-                self._beans[v] = [d for d in whole[v] if d.cls != GRASPER]
-                near = np.zeros(len(whole[v]), bool)
-                for t, head in enumerate(self._heads):  # the whole frame found this tool here
-                    if np.isfinite(head[v]).all():
-                        close = np.array([d.cls == GRASPER and np.hypot(*(head_centre(d) - head[v]))
-                                          <= self.gate * min(ww, wh) for d in whole[v]], bool)
-                        seen[t] += bool(close.any())
-                        if close.any():
-                            self._confirmed[t][v] = self._k
-                        near |= close
-                new = [d.keypoints[WRIST] for d, n in zip(whole[v], near) if d.cls == GRASPER and not n]
-                if new and self._heads:   # searching, everything is new: the reconstruction finds it
-                    self._unexplained[v] = (self._k, np.array(new, float))
-                    added = True
-            if added and self._came_in():
-                self._force_full = True
+                if images[v] is not None:
+                    out[v] = whole[v]
         for (t, v, cx, cy), (x0, y0, dets) in zip(jobs, found):
             fh, fw = images[v].shape[:2]
             # the grasper whose head is nearest where this tool's was (two tools' windows may
@@ -266,6 +267,36 @@ class GuidedStage:
             self._force_full = True
         return out
 
+    def _whole_frames(self, images, full: list[int]) -> tuple[list[list[Detection]], list[int]]:
+        """The whole frames of the views ``full``: their beans held from now on, the tracked tools
+        they found confirmed there, graspers that no tracked tool explains noted (two views'
+        agreeing bring a full pass: ``_came_in``). Returns the detections per view and per
+        tracked tool in how many of these views it was found."""
+        wh, ww = self.detector.window_hw
+        seen = [0] * len(self._heads)
+        added = False          # only new unexplained graspers can change what _came_in finds
+        whole = self.detector.detect([im if v in full else None for v, im in enumerate(images)], heads=False)
+        for v in full:
+            if images[v] is None:
+                continue
+            self._beans[v] = [d for d in whole[v] if d.cls != GRASPER]
+            near = np.zeros(len(whole[v]), bool)
+            for t, head in enumerate(self._heads):  # the whole frame found this tool here
+                if np.isfinite(head[v]).all():
+                    close = np.array([d.cls == GRASPER and np.hypot(*(head_centre(d) - head[v]))
+                                      <= self.gate * min(ww, wh) for d in whole[v]], bool)
+                    seen[t] += bool(close.any())
+                    if close.any():
+                        self._confirmed[t][v] = self._k
+                    near |= close
+            new = [d.keypoints[WRIST] for d, n in zip(whole[v], near) if d.cls == GRASPER and not n]
+            if new and self._heads:   # searching, everything is new: the reconstruction finds it
+                self._unexplained[v] = (self._k, np.array(new, float))
+                added = True
+        if added and self._came_in():
+            self._force_full = True
+        return whole, seen
+
     def _came_in(self) -> bool:
         """A tool came in: graspers that no tracked tool explains, in the whole frames of two
         views within one staggered round, whose wrists triangulate to one point (a false
@@ -286,7 +317,12 @@ class GuidedStage:
 
     # -- where to look next ----------------------------------------------------------------------
     def observe(self, rec: Reconstruction) -> None:
-        """Place next frame set's windows from this one's (tracked) tools."""
+        """The deferred whole frames of this frame set (``defer_full``), then the next frame
+        set's windows and crops placed from this one's (tracked) tools."""
+        if self._deferred is not None:
+            images, full = self._deferred
+            self._deferred = None
+            self._whole_frames(images, full)   # compared with the heads this frame set was planned on
         heads, axes, confirmed = [], [], []
         V = len(self.rig)
         for tool in rec.tools:

@@ -6,6 +6,7 @@ frame sets (counted) instead of falling behind:
 
     acquire thread:  source.read()                         -> frames mailbox
     main thread:     decode -> detect -> reconstruct -> track -> publish pose -> scene mailbox
+                     -> plan the next frame set's detection (detector.observe)
                      (a frame set that waited nearly a frame interval gives way to the next:
                      pipeline.catch_next_ms)
     render thread:   render viewpoints (degrading when late) -> JPEG -> publish views
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -127,7 +129,6 @@ class Pipeline:
         t1 = time.perf_counter()
         rec = self.reconstruct(dets, self.tracker.priors())           # reconstruct
         rec = self.tracker.update(rec, fs.capture_ns / 1e9)
-        self.detector.observe(rec)                                    # where to look next
         t2 = time.perf_counter()
         self.stats.time("decode", (td - t0) * 1e3)
         self.stats.time("detect", (t1 - td) * 1e3)
@@ -228,6 +229,8 @@ class Pipeline:
     def run(self, duration_s: float | None = None, on_second=None) -> None:
         """Run until ``stop`` is set or ``duration_s`` passes; on_second(stats) once a second."""
         self.source.open()
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(self.cfg.pipeline.switch_interval_ms / 1e3)
         threads = [threading.Thread(target=self._acquire, name="acquire", daemon=True),
                    threading.Thread(target=self._render, name="render", daemon=True)]
         for t in threads:
@@ -240,11 +243,12 @@ class Pipeline:
                 if fs is not None:
                     try:
                         done = self.step(fs)
-                        if self.on_processed is not None:
-                            self.on_processed(done)
-                        if self.scenes.put(done):
+                        if self.scenes.put(done):             # the render thread starts on it now
                             with self.stats.lock:
                                 self.stats.dropped += 1
+                        self.detector.observe(done.rec)       # where to look next: off the latency path
+                        if self.on_processed is not None:
+                            self.on_processed(done)
                     except Exception as exc:
                         self._fault("detect/reconstruct", exc)
                 if time.monotonic() >= next_tick:
@@ -256,3 +260,4 @@ class Pipeline:
             for t in threads:
                 t.join(timeout=2.0)
             self.source.close()
+            sys.setswitchinterval(switch)

@@ -200,7 +200,7 @@ def build_detector(cfg: ApplianceConfig, clip: Clip | None = None, rig: Rig | No
 
         return GuidedStage(det, rig or build_rig(cfg), cfg.detector.full_every, cfg.reconstruct.min_views,
                            staggered=cfg.detector.staggered, max_windows=cfg.detector.max_windows,
-                           pose_every=cfg.detector.pose_every)
+                           pose_every=cfg.detector.pose_every, defer_full=cfg.detector.defer_full)
     return ModelStage(det)
 
 

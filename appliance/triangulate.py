@@ -49,31 +49,22 @@ def dlt(P: np.ndarray, uv: np.ndarray, weights: np.ndarray | None = None,
     seen = np.all(np.isfinite(uv), axis=-1)  # (V, N)
     if w is not None:
         seen &= np.isfinite(w) & (w > 0)
-    # Condition the world frame: centre on the cameras, 100 mm units.
-    c = _conditioning_center(P.tobytes(), P.shape[0])
-    T = np.eye(4)
-    T[:3, :3] *= 100.0
-    T[:3, 3] = c
-    Pn = P @ T
-    Pn = Pn / np.linalg.norm(Pn[:, 2, :3], axis=1)[:, None, None]  # m3 . X = depth / 100
-    x = np.where(seen, uv[..., 0], 0.0)
-    y = np.where(seen, uv[..., 1], 0.0)
-    r1 = x[..., None] * Pn[:, None, 2, :] - Pn[:, None, 0, :]  # (V, N, 4)
-    r2 = y[..., None] * Pn[:, None, 2, :] - Pn[:, None, 1, :]
+    c, Pn = _conditioned(P.tobytes(), P.shape[0])
+    xy = np.where(seen[..., None], uv, 0.0)
+    r = xy[..., None] * Pn[:, None, 2:3, :] - Pn[:, None, :2, :]    # (V, N, 2, 4): eq. 3's two rows
     # G^T G (eq. 5) as a weighted sum of each view's two rows' outer products (V, N, 4, 4), made
     # once: a re-solve only re-weights them.
-    O = np.einsum("vni,vnj->vnij", r1, r1) + np.einsum("vni,vnj->vnij", r2, r2)
+    O = np.einsum("vnki,vnkj->vnij", r, r)
     w2 = seen.astype(float) if w is None else np.where(seen, w, 0.0) ** 2
     s2 = w2
-    for it in range(iterations + 1):
-        # smallest eigenvector of the 4x4 G^T G: much cheaper than a batched SVD of G
-        _, vecs = np.linalg.eigh(np.einsum("vn,vnij->nij", s2, O))
-        Yh = vecs[:, :, 0]
-        if it < iterations:
-            with np.errstate(invalid="ignore", divide="ignore"):
-                d = Pn[:, 2, :] @ (Yh / Yh[:, 3:4]).T             # (V, N) depth / 100
-            s2 = w2 / np.where(np.isfinite(d) & (d > 1e-3), d, 1.0) ** 2
     with np.errstate(invalid="ignore", divide="ignore"):
+        for it in range(iterations + 1):
+            # smallest eigenvector of the 4x4 G^T G: much cheaper than a batched SVD of G
+            _, vecs = np.linalg.eigh(np.einsum("vn,vnij->nij", s2, O))
+            Yh = vecs[:, :, 0]
+            if it < iterations:
+                d = (Pn[:, 2, :] @ Yh.T) / Yh[:, 3]                      # (V, N) depth / 100
+                s2 = w2 / np.where(np.isfinite(d) & (d > 1e-3), d, 1.0) ** 2
         Y = Yh[:, :3] / Yh[:, 3:4]
     X = Y * 100.0 + c
     X[seen.sum(axis=0) < 2] = np.nan
@@ -81,10 +72,21 @@ def dlt(P: np.ndarray, uv: np.ndarray, weights: np.ndarray | None = None,
 
 
 @functools.lru_cache(maxsize=64)
-def _conditioning_center(P_bytes: bytes, V: int) -> np.ndarray:
+def _conditioned(P_bytes: bytes, V: int) -> tuple[np.ndarray, np.ndarray]:
+    """The world frame conditioned for eq. 5: centred on the cameras, in 100 mm units, each
+    (3, 4) scaled so that m3 . X is the depth / 100. Returns the centre (3,) and the (V, 3, 4)
+    matrices in that frame; a rig's are made once."""
     P = np.frombuffer(P_bytes, float).reshape(V, 3, 4)
     centers = np.array([_center(p) for p in P])
-    return centers.mean(axis=0) if np.all(np.isfinite(centers)) else np.zeros(3)
+    c = centers.mean(axis=0) if np.all(np.isfinite(centers)) else np.zeros(3)
+    T = np.eye(4)
+    T[:3, :3] *= 100.0
+    T[:3, 3] = c
+    Pn = P @ T
+    Pn = Pn / np.linalg.norm(Pn[:, 2, :3], axis=1)[:, None, None]
+    for a in (c, Pn):
+        a.setflags(write=False)
+    return c, Pn
 
 
 def _center(P: np.ndarray) -> np.ndarray:

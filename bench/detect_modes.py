@@ -71,6 +71,13 @@ MODES = [
     ("staggered 4 input 192x256 pose windows never", -4, (160, 224), False, (192, 256), 0, 0),
     ("staggered 4 input 192x256 max 6 windows pose windows every 2", -4, (160, 224), False, (192, 256), 6, 2),
     ("staggered 4 input 192x256 max 6 windows pose windows never", -4, (160, 224), False, (192, 256), 6, 0),
+    # fewer whole frames between: a 5-view frame set then has at most one (full_every 5)
+    ("staggered 5 input 192x256 pose windows never", -5, (160, 224), False, (192, 256), 0, 0),
+    ("staggered 6 input 192x256 pose windows never", -6, (160, 224), False, (192, 256), 0, 0),
+    ("staggered 8 input 192x256 pose windows never", -8, (160, 224), False, (192, 256), 0, 0),
+    # the whole frames after the pose is out (detector.defer_full): the time detect takes on
+    # the latency's path, and then observe's
+    ("staggered 8 input 192x256 pose windows never deferred", -8, (160, 224), False, (192, 256), 0, 0, True),
 ]
 
 
@@ -104,10 +111,10 @@ def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
                        head_model=cfg.resolve(cfg.detector.head_model) if cfg.detector.head_model else None)
         # a negative full_every: staggered full passes (guided.py)
         stage = (GuidedStage(det, rig, abs(every), staggered=every < 0, max_windows=more[0] if more else 0,
-                             pose_every=more[1] if len(more) > 1 else 1)
+                             pose_every=more[1] if len(more) > 1 else 1, defer_full=len(more) > 2 and more[2])
                  if abs(every) > 1 else ModelStage(det))
         rec, tracker = Reconstructor.from_config(rig, cfg), Tracker.from_config(cfg)  # the config's ports, smoothing
-        err, ms, tools = {"jaw_mm": [], "wrist_mm": [], "shaft_deg": []}, [], []
+        err, ms, tools, observe_ms = {"jaw_mm": [], "wrist_mm": [], "shaft_deg": []}, [], [], []
         angles = []     # (measured, true) jaw opening, degrees
         for i in range(frames):
             fs = SimpleNamespace(images=lambda i=i: images[i])
@@ -115,7 +122,9 @@ def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
             dets = stage.detect_frameset(fs)
             ms.append((time.perf_counter() - t0) * 1e3)
             r = tracker.update(rec(dets, tracker.priors()), i / clip.fps)
+            t0 = time.perf_counter()
             stage.observe(r)
+            observe_ms.append((time.perf_counter() - t0) * 1e3)
             tools.append(len(r.tools))
             truth = clip.truths[i]
             for t in r.tools:
@@ -129,11 +138,13 @@ def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
                "tools_in_view_per_frame": float(np.mean(in_view)),
                **{k: float(np.nanmedian(v)) if v else None for k, v in err.items()},
                "detect_median_ms": float(np.median(ms)), "detect_p90_ms": float(np.percentile(ms, 90)),
-               "detect_mean_ms": float(np.mean(ms)), "jaw_angle_corr": _corr(angles)}
+               "detect_mean_ms": float(np.mean(ms)), "observe_mean_ms": float(np.mean(observe_ms)),
+               "jaw_angle_corr": _corr(angles)}
         print(f"{name:<34} full {row['full_passes']:3d} win {row['window_passes']:3d} tools {row['tools_per_frame']:.2f}"
               f" (in view {row['tools_in_view_per_frame']:.2f}) read {row['views_read']:.2f} | jaw {row['jaw_mm']:.2f} wrist {row['wrist_mm']:.2f} mm shaft {row['shaft_deg']:.2f} deg"
               f" jaw angle r {row['jaw_angle_corr']:.2f}"
-              f" | detect {row['detect_median_ms']:.1f} / {row['detect_p90_ms']:.1f} ms (mean {row['detect_mean_ms']:.1f})",
+              f" | detect {row['detect_median_ms']:.1f} / {row['detect_p90_ms']:.1f} ms (mean {row['detect_mean_ms']:.1f};"
+              f" then observe {row['observe_mean_ms']:.1f})",
               flush=True)
         out.append(row)
     return out

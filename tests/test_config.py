@@ -25,7 +25,7 @@ def test_unknown_key_names_file_path_and_allowed(tmp_path):
     p.write_text("[detector]\nmodle = 'x.onnx'\n")
     with pytest.raises(ConfigError) as e:
         load_config(p)
-    assert str(e.value) == (f"{p}: detector.modle: unknown key; allowed here: conf_threshold, "
+    assert str(e.value) == (f"{p}: detector.modle: unknown key; allowed here: conf_threshold, defer_full, "
                             "full_every, head_model, input, iou_threshold, kpt_conf_threshold, max_batch, max_windows, model, oks_sigmas, pose_every, providers, refine, staggered, threads, type, window")
 
 

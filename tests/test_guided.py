@@ -343,3 +343,39 @@ def test_pose_every_follows_with_the_head_model_only_where_the_pose_model_found_
 def test_pose_every_needs_a_head_model(fixed_one, rig):
     st = GuidedStage(Detector(fixed_one, window_hw=(256, 320)), rig, full_every=4, pose_every=0)
     assert st.pose_every == 1                      # nothing to follow with: windows as before
+
+
+def test_defer_full_runs_a_views_whole_frame_after_the_pose(fixed_one, rig):
+    """defer_full: the staggered view's whole frame is left for observe(), after the frame set's
+    pose is out; the head model follows the tool in that view meanwhile, and the whole frame's
+    beans count from the next frame set on. A search (nothing tracked) does not wait."""
+    from test_head import HEAD as HEAD_MODEL
+
+    if not HEAD_MODEL.is_file():
+        pytest.skip(f"no shipped head model at {HEAD_MODEL}")
+    det = Detector(fixed_one, window_hw=(256, 320), head_model=HEAD_MODEL)
+    st = GuidedStage(det, rig, full_every=4, staggered=True, pose_every=0, defer_full=True)
+    fs = _frames()
+    tool = np.array([[5, 0, 10], [-5, 0, 10], [0, 10, 15], [0, 40, 30]], float)
+    st.detect_frameset(fs)                         # k = 1: the whole frame everywhere, now
+    assert st._deferred is None
+    st.observe(_rec([tool]))
+    whole, full, jobs, follow, read = st._plan_for(fs)
+    assert not whole and full == [2]               # k = 2: view 2's whole frame, later
+    assert jobs == [] and (0, 2) in follow         # ... and the head model follows the tool there
+    st._beans[2] = []
+    out = st.detect_frameset(fs)
+    assert [d for d in out[2] if d.cls == 1] == []  # no whole frame yet: view 2's held beans
+    assert st._deferred is not None and st._deferred[1] == [2]
+    st.observe(_rec([tool]))                       # the pose is out: now view 2's whole frame
+    assert st._deferred is None
+    assert len([d for d in st._beans[2] if d.cls == 1]) == 2   # the fixed model's two beans
+    # nothing tracked: the search's whole frames are needed now
+    st.observe(_rec([]))
+    st._force_full = False
+    *_, read = st._plan_for(fs)
+    assert st._searching()
+    st._beans = [[] for _ in range(len(rig))]
+    st.detect_frameset(fs)
+    assert st._deferred is None
+    assert all(len(st._beans[v]) == 2 for v in range(len(rig)) if read[v])

@@ -1,6 +1,7 @@
 """The loop on the fake array with the oracle detector: it keeps its rate and says
 what happened when views stop, detections vanish or a display sends nonsense."""
 import socket
+import sys
 import time
 
 import numpy as np
@@ -35,10 +36,13 @@ def clip(cfg):
 
 def test_frames_flow_and_poses_match_truth(cfg, clip):
     p = Pipeline(cfg, clip=clip)
-    seen = []
+    seen, switch = [], []
     p.publisher = type("Capture", (), {"publish_pose": lambda self, m: seen.append(m) or True,
-                                       "publish_view": lambda self, *a: True})()
+                                       "publish_view": lambda self, *a: switch.append(sys.getswitchinterval())})()
+    before = sys.getswitchinterval()
     p.run(duration_s=3.0)
+    # the GIL changes hands every pipeline.switch_interval_ms while the loop runs, as before after
+    assert set(switch) == {cfg.pipeline.switch_interval_ms / 1e3} and sys.getswitchinterval() == before
     s = p.status()
     assert s.frames_processed >= 30
     assert s.frames_in >= s.frames_processed

@@ -48,6 +48,11 @@ class Detector(Strict):
     # tools from where they project (a 96x96 crop, not a 160x224 window). 1: windows every frame
     # set; 0: windows only where the pose model has not found the tool lately (guided.py).
     pose_every: int = Field(1, ge=0, le=30)
+    # staggered, with pose_every != 1: a view's whole-frame pass runs after the frame set's pose
+    # is published (before the next is planned), and the head model follows the tools in that
+    # view meanwhile; its beans, confirmations and new tools count from the next frame set on.
+    # Takes the pose model's whole-frame pass (about 9 ms at 192x256) off the latency (guided.py).
+    defer_full: bool = False
     # OKS per-keypoint constants k_i (paper eq. 7), per class: jaw, jaw, wrist, shaft for a
     # grasper; a bean's four slots all hold its centre, and a bean is ~15 px, so its k is wider
     # (k 0.1 of a 15 px bean: OKS 0.5 at ~1.8 px)
@@ -143,5 +148,11 @@ class Pipeline(Strict):
     # bench pipeline, 5 views, one run: 0 ms 20.2 frame sets/s, latency 78.7 / 105.2 ms; 6 ms
     # 19.9/s, 72.8 / 98.5 ms; 10 ms 19.9/s, 67.9 / 94.0 ms
     catch_next_ms: float = Field(10.0, ge=0, le=100)
+    # how often Python hands the GIL between the loop's threads (sys.setswitchinterval; Python's
+    # default is 5 ms). A thread woken by a finished decode, inference or frame waits up to this
+    # for a thread busy in numpy. bench pipeline, 5 views, full_every 8, catch_next_ms 26: 1 ms
+    # 23.8 and 24.6 frame sets/s, latency 45.4 / 77.1 and 44.7 / 66.5 ms; 5 ms 23.0 and 21.9/s,
+    # 48.1 / 77.5 and 50.0 / 78.1 ms; 0.5 ms 23.9/s, 46.4 / 67.9 ms
+    switch_interval_ms: float = Field(1.0, gt=0, le=100)
     stats_interval_s: float = Field(1.0, gt=0)
     warmup_frames: int = Field(10, ge=0)
