@@ -164,7 +164,9 @@ def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int
 
 def bench_guided(cfg, sets: int = 300, block: int = 30, stock: bool = True) -> dict:
     """The config's detect stage as the daemon runs it (tracker-guided, the head model, the
-    reconstruction and tracker placing its windows; those two not timed) on the fake array's
+    reconstruction and tracker placing its windows; those two not timed, and the whole frames
+    that ``detector.defer_full`` leaves for after the pose timed with it: "guided"; without them,
+    what the latency sees: "guided_before_pose") on the fake array's
     clip, frame set after frame set, against the stock predictor on the same frame sets, in
     alternating blocks. Mean and median per frame set: the guided cost varies from one frame
     set to the next (a full pass, windows, the head model alone), so the mean is what a
@@ -203,7 +205,7 @@ def bench_guided(cfg, sets: int = 300, block: int = 30, stock: bool = True) -> d
     for i in range(min(10, len(frames))):   # warm both up; then start the clip from its first frame set again
         for fn in runs.values():
             fn(frames[i])
-    times: dict[str, list[float]] = {"guided": [], **{k: [] for k in runs}}
+    times: dict[str, list[float]] = {"guided": [], "guided_before_pose": [], **{k: [] for k in runs}}
     cpu: dict[str, list[float]] = {k: [] for k in times}
     for start in range(0, len(frames), block):
         idx = range(start, min(start + block, len(frames)))
@@ -211,9 +213,15 @@ def bench_guided(cfg, sets: int = 300, block: int = 30, stock: bool = True) -> d
         for i in idx:
             c0, t0 = time.process_time(), time.perf_counter()
             dets = guided(i)
-            times["guided"].append((time.perf_counter() - t0) * 1e3)
-            cpu["guided"].append((time.process_time() - c0) * 1e3)
-            stage.observe(tracker.update(rec(dets, tracker.priors()), i / clip.fps))
+            t1, c1 = time.perf_counter(), time.process_time()
+            r = tracker.update(rec(dets, tracker.priors()), i / clip.fps)
+            t2, c2 = time.perf_counter(), time.process_time()
+            stage.observe(r)    # with detector.defer_full, the whole frames left for after the pose
+            t3, c3 = time.perf_counter(), time.process_time()
+            times["guided"].append((t1 - t0 + t3 - t2) * 1e3)
+            cpu["guided"].append((c1 - c0 + c3 - c2) * 1e3)
+            times["guided_before_pose"].append((t1 - t0) * 1e3)
+            cpu["guided_before_pose"].append((c1 - c0) * 1e3)
         for name, fn in runs.items():
             time.sleep(0.2)
             for i in idx:
@@ -234,13 +242,13 @@ def bench_guided(cfg, sets: int = 300, block: int = 30, stock: bool = True) -> d
 
 def report_guided(g: dict) -> str:
     lines = [f"on the fake array's clip ({g['sets']} frame sets of {g['views']} views, tracked; {g['stage']}):",
-             f"{'':<14}{'mean':>9}{'median':>9}{'p99':>9}  ms per frame set"]
-    for name in ("guided", "stock"):
+             f"{'':<19}{'mean':>9}{'median':>9}{'p99':>9}  ms per frame set"]
+    for name in ("guided", "guided_before_pose", "stock"):
         v = g.get(name)
         if isinstance(v, dict):
-            lines.append(f"{name:<14}{v['mean_ms']:9.1f}{v['median_ms']:9.1f}{v['p99_ms']:9.1f}")
+            lines.append(f"{name:<19}{v['mean_ms']:9.1f}{v['median_ms']:9.1f}{v['p99_ms']:9.1f}")
         elif isinstance(v, str):
-            lines.append(f"{name:<14}{v}")
+            lines.append(f"{name:<19}{v}")
     if g.get("passes"):
         lines.append("guided passes: " + ", ".join(f"{k} {v}" for k, v in g["passes"].items()))
     if "speedup_mean" in g:
@@ -259,7 +267,7 @@ def report(r: dict) -> str:
         if isinstance(v, dict):
             lines.append(f"{name:<14}{v['median_ms']:9.1f}{v['p99_ms']:9.1f}{v['cpu_median_ms']:9.1f}")
         elif isinstance(v, str):
-            lines.append(f"{name:<14}{v}")
+            lines.append(f"{name:<19}{v}")
     s = r["ours_stages_median_ms"]
     lines.append(f"ours by stage (median): letterbox {s['letterbox']:.1f}, inference {s['inference']:.1f}, "
                  f"decode {s['decode']:.1f} ms")

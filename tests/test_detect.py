@@ -486,5 +486,8 @@ def test_bench_detector_clip_runs_the_configs_guided_stage():
     g = bench_guided(load_config(None), sets=6, block=3, stock=False)
     assert g["stage"] == "GuidedStage" and g["views"] == 5 and g["sets"] == 6
     assert g["guided"]["n"] == 6 and g["guided"]["mean_ms"] > 0
+    # what the latency sees leaves out the whole frames deferred to after the pose, no more
+    assert g["guided_before_pose"]["n"] == 6
+    assert 0 < g["guided_before_pose"]["mean_ms"] <= g["guided"]["mean_ms"]
     assert g["passes"]["full"] >= 1 and sum(g["passes"].values()) >= 6
     assert "on the fake array's clip (6 frame sets of 5 views" in report_guided(g)
