@@ -192,6 +192,7 @@ def score(preds: Sequence[Objects], truths: Sequence[Objects], sigmas, nc: int, 
     swaps = [JAWS] if symmetric_jaws else []
     tally = {(kind, c): _Tally([], [], []) for kind in ("box", "pose") for c in range(nc)}
     errors: dict[str, list[float]] = {"jaw_px": [], "wrist_px": [], "shaft_px": [], "bean_px": []}
+    sizes: dict[int, list[tuple[float, bool]]] = {c: [] for c in range(nc)}   # (box side px, found)
     for pred, gt in zip(preds, truths):
         for c in range(nc):
             g = gt.take(gt.cls == c)
@@ -214,6 +215,9 @@ def score(preds: Sequence[Objects], truths: Sequence[Objects], sigmas, nc: int, 
                 if kind == "box":
                     sel = (m[0] > -1) & (p.score > conf_threshold)
                     _pixel_errors(p.kpts[sel, :, :2], g.kpts[m[0][sel]], c, errors)
+                    found = np.zeros(len(g.cls), bool)
+                    found[m[0][sel]] = True
+                    sizes[c] += zip(np.sqrt(np.maximum(area, 0)).tolist(), found.tolist())
     out: dict = {"conf_threshold": conf_threshold, "max_dets": max_dets}
     for kind in ("box", "pose"):
         rows = {}
@@ -235,9 +239,28 @@ def score(preds: Sequence[Objects], truths: Sequence[Objects], sigmas, nc: int, 
         out[kind] = {key: float(np.mean([r[key] for r in valid])) if valid else float("nan")
                      for key in ("precision", "recall", "map50", "map50_95")}
         out[kind]["per_class"] = rows
+    out["box_recall_by_size"] = {c: _by_size(sizes[c]) for c in range(nc)}
     out["median_px"] = {k: (float(np.median(v)) if v else float("nan")) for k, v in errors.items()}
     out["p90_px"] = {k: (float(np.percentile(v, 90)) if v else float("nan")) for k, v in errors.items()}
     out["n_px"] = {k: len(v) for k, v in errors.items()}
+    return out
+
+
+SIZE_BINS_PX = (0, 8, 16, 32, 64, 128)
+
+
+def _by_size(rows: list[tuple[float, bool]]) -> list[dict]:
+    """Box recall (IoU 0.5, above the confidence threshold) by the labelled box's side
+    (sqrt of its area) in ``SIZE_BINS_PX``: where the misses are (a bean in a cup, a head cut
+    by the frame's edge)."""
+    side = np.array([r[0] for r in rows], float)
+    found = np.array([r[1] for r in rows], bool)
+    out = []
+    for lo, hi in zip(SIZE_BINS_PX, SIZE_BINS_PX[1:] + (float("inf"),)):
+        sel = (side >= lo) & (side < hi)
+        if sel.any():
+            out.append({"side_px": [lo, None if hi == float("inf") else hi], "n_gt": int(sel.sum()),
+                        "recall": float(found[sel].mean())})
     return out
 
 
@@ -351,6 +374,12 @@ def table(result: dict, names: dict[int, str] | None = None) -> str:
             lines.append(f"{var} at the best-F1 confidence (as Ultralytics' val reports P, R): box P {b['precision']:.3f} "
                          f"R {b['recall']:.3f} (conf {b['conf']}), pose P {p['precision']:.3f} "
                          f"R {p['recall']:.3f} (conf {p['conf']})")
+    for var, r in result["variants"].items():
+        for c, bins in r.get("box_recall_by_size", {}).items():
+            label = (names or {}).get(int(c), str(c))
+            cells = ", ".join(f"{b['side_px'][0]}-{b['side_px'][1] or ''} px {b['recall']:.2f} ({b['n_gt']})"
+                              for b in bins)
+            lines.append(f"{var} {label} box recall by labelled size (side, recall (labelled)): {cells}")
     return "\n".join(lines)
 
 

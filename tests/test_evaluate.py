@@ -103,6 +103,9 @@ def test_score_threshold_jaw_order_and_pixel_errors():
     assert r["box"]["per_class"][0]["precision"] == 1.0           # the 0.2 false positive is below 0.35
     assert r["box"]["per_class"][1]["recall"] == 0.0               # the bean at 0.3 is below 0.35
     assert r["box"]["per_class"][1]["map50"] == pytest.approx(1.0)               # but it ranks first for AP
+    # recall by the labelled box's side: the 40x100 grasper (63 px) found, the 10 px bean not
+    assert r["box_recall_by_size"][0] == [{"side_px": [32, 64], "n_gt": 1, "recall": 1.0}]
+    assert r["box_recall_by_size"][1] == [{"side_px": [8, 16], "n_gt": 1, "recall": 0.0}]
     s = score([pred], [gt], K, 2, conf_threshold=0.35, symmetric_jaws=False)
     assert s["pose"]["per_class"][0]["map50"] < r["pose"]["per_class"][0]["map50"]
     # best F1 over one shared threshold: above 0.2 and at most 0.29 keeps the bean at 0.3 and
@@ -128,6 +131,7 @@ def test_table_shape():
     lines = text.splitlines()
     assert "box P" in lines[0] and "pose P" in lines[0]
     assert lines[2].startswith("S1") and "grasper" in lines[3] and lines[5].startswith("S4")
+    assert "S4 bean box recall by labelled size (side, recall (labelled)): 8-16 px 1.00 (1)" in lines
 
 
 # -- against pycocotools ---------------------------------------------------------------------------
