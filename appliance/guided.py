@@ -33,11 +33,18 @@ the frame set's passes will read; ``detect_frameset(fs)`` runs them.
 v only in frame sets k with (k + v) % pose_every == 0 (0: never). In the other views the head
 model alone follows each tracked tool: its crop is placed where the tool's wrist and shaft
 project from the last frame set, once more where the head model then puts the wrist (if that
-is more than ``settle_px`` away), and its wrist and jaw tips are that view's detection (the shaft point, the tracker's own, is not).
-A 96x96 crop costs a fraction of a 160x224 window. The head model cannot say that a tool has
-gone, so it follows a tool only in views where the pose model found it within ``full_every``
-frame sets, never a held one; a tool stays tracked only while the pose model finds it in
-``min_views`` views within ``full_every`` frame sets; otherwise every view looks again.
+is more than ``settle_px`` away), and its wrist and jaw tips are that view's detection (the
+shaft point, the tracker's own, is not). A 96x96 crop costs a fraction of a 160x224 window.
+The head model cannot say that a tool has gone, so it follows a tool only in views where the
+pose model found it within ``full_every`` frame sets, never a held one; a tool stays tracked
+only while the pose model finds it in ``min_views`` views within ``full_every`` frame sets;
+otherwise every view looks again.
+
+``defer_full`` (staggered, with the head model following): a tracked frame set's staggered whole
+frames are not run in ``detect_frameset`` but in ``observe``, once the frame set's pose is out;
+the head model follows the tools in those views too, and what the whole frames find (beans,
+confirmations, a tool coming in) counts from the next frame set. ``full_every`` gets one frame
+set of grace for it. A search and a whole pass of every view run at once.
 """
 from __future__ import annotations
 
@@ -179,7 +186,8 @@ class GuidedStage:
         if hasattr(self.detector, "refine_heads"):   # the graspers kept, in one head-model call
             # a followed wrist that landed within settle_px of where its crop was placed had
             # its crop where the second would be: only those that moved are read again
-            again = ([[i for i, (d, p) in enumerate(zip(ds, ps)) if np.hypot(*(d.keypoints[WRIST] - p)) > self.settle_px]
+            again = ([[i for i, (d, p) in enumerate(zip(ds, ps))
+                       if np.hypot(*(d.keypoints[WRIST] - p)) > self.settle_px]
                       for ds, ps in zip(placed, starts)] if placed else [[] for _ in out])
             both = [o + [placed[v][i] for i in a] for v, (o, a) in enumerate(zip(out, again))]
             self.detector.refine_heads(images, both)
