@@ -111,6 +111,13 @@ def make_session(path: Path, providers: Sequence[str], threads: int, spin: bool,
     # The memory-pattern planner keeps one arena plan per batch size seen (5 views, 10 windows,
     # ...): 26 MB more at 10 views, for no measurable speed (bench detector).
     opts.enable_mem_pattern = False
+    # Nor its CPU arena: it grows in steps of several MB to each new peak (a forced whole pass
+    # beside windows) and never gives them back; glibc's malloc reuses what is freed. 10-minute
+    # soak, 5 views: RSS 319-330 MB from the 3rd minute, -0.3 MB over the second half; with the
+    # arena a step of 8 MB at 6 min (+10 MB over the second half), and over 40 min 317 -> 336 MB
+    # with a 7 MB step at 34 min. Same speed (bench pipeline, alternating, two runs each: 22.4
+    # and 24.9 frame sets/s at 40.5 / 35.9 ms without, 23.9 and 23.8 at 38.3 / 37.7 ms with).
+    opts.enable_cpu_mem_arena = False
     if not spin:
         # Idle pool threads otherwise busy-wait after each op; on 2 cores shared with capture and
         # rendering that spinning costs more than it saves (measured: bench detector --ablation).
