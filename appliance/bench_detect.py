@@ -267,7 +267,7 @@ def report(r: dict) -> str:
         if isinstance(v, dict):
             lines.append(f"{name:<14}{v['median_ms']:9.1f}{v['p99_ms']:9.1f}{v['cpu_median_ms']:9.1f}")
         elif isinstance(v, str):
-            lines.append(f"{name:<19}{v}")
+            lines.append(f"{name:<14}{v}")
     s = r["ours_stages_median_ms"]
     lines.append(f"ours by stage (median): letterbox {s['letterbox']:.1f}, inference {s['inference']:.1f}, "
                  f"decode {s['decode']:.1f} ms")
