@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import report_file
 from .errors import ApplianceError
 
 
@@ -286,6 +287,7 @@ def cmd_bench_detector(args) -> int:
     from .config import load_config
 
     cfg = load_config(getattr(args, "config", None))
+    report_file.prepare(args.out)
     model = Path(args.model) if args.model else cfg.resolve(cfg.detector.model)
     r = bench(model, Path(args.data), sets=args.sets, views=args.views, threads=args.threads or cfg.detector.threads,
               conf=cfg.detector.conf_threshold, iou=cfg.detector.iou_threshold, stock=not args.no_stock,
@@ -298,8 +300,7 @@ def cmd_bench_detector(args) -> int:
         r["clip"] = bench_guided(cfg, sets=args.sets, stock=not args.no_stock)
         print(report_guided(r["clip"]))
     if args.out:
-        Path(args.out).write_text(json.dumps(r, indent=1) + "\n")
-        print(f"wrote {args.out}")
+        report_file.write(args.out, json.dumps(r, indent=1) + "\n")
     return 0
 
 

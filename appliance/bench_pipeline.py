@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import report_file
 from .config import REPO, load_config
 
 
@@ -214,6 +215,7 @@ def format_result(r: dict) -> str:
 
 def cmd_bench_pipeline(args) -> int:
     configs = args.config or [str(REPO / "config" / "box-5cam.toml"), str(REPO / "config" / "box-10cam.toml")]
+    report_file.prepare(args.out)
     results = []
     # each config in a fresh process: a second pipeline in the same one would count what the
     # first left behind in its resident size (10 views after 5 read 429 MB, alone 345-353)
@@ -224,7 +226,7 @@ def cmd_bench_pipeline(args) -> int:
         print(format_result(r), flush=True)
         results.append(r)
     if args.out:
-        Path(args.out).write_text(json.dumps(results, indent=2))
+        report_file.write(args.out, json.dumps(results, indent=2) + "\n")
     return 0
 
 

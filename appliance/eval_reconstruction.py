@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import report_file
 from .config import load_config
 from .reconstruct import BEAN, GRASPER, Reconstructor, oriented, through_port
 from .triangulate import shaft_direction, triangulate_robust
@@ -274,12 +275,12 @@ def format_table(res: dict) -> str:
 
 
 def cmd_eval_reconstruction(args) -> int:
+    report_file.prepare(args.out)
     res = evaluate(args.config, args.frames, args.detector, args.noise_px, args.perturb_deg,
                    args.perturb_mm, args.threshold_px, args.seed)
     print(format_table(res))
     if args.out:
-        Path(args.out).write_text(json.dumps(res, indent=2))
-        print(f"wrote {args.out}")
+        report_file.write(args.out, json.dumps(res, indent=2) + "\n")
     return 0
 
 
