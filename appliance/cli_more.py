@@ -15,7 +15,7 @@ def cmd_run(args) -> int:
 
 
 # Stage modules that add their own commands with ``register(subparsers)``.
-MODULES = ("appliance.evaluate", "appliance.bench_detect", "appliance.watch", "appliance.calibrate.cli",
+MODULES = ("appliance.eval_detector", "appliance.bench_detect", "appliance.watch", "appliance.calibrate.cli",
            "appliance.doctor", "appliance.eval_reconstruction", "appliance.bench_pipeline",
            "appliance.record_cli")
 

@@ -8,6 +8,7 @@ export, e.g. a checkpoint during training).
 """
 from __future__ import annotations
 
+import json
 import os
 import struct
 import functools
@@ -491,3 +492,22 @@ def test_bench_detector_clip_runs_the_configs_guided_stage():
     assert 0 < g["guided_before_pose"]["mean_ms"] <= g["guided"]["mean_ms"]
     assert g["passes"]["full"] >= 1 and sum(g["passes"].values()) >= 6
     assert "on the fake array's clip (6 frame sets of 5 views" in report_guided(g)
+
+
+def test_eval_detector_command_scores_the_dataset_at_the_input_asked(tmp_path, capsys):
+    from appliance.cli import main
+    from appliance.evaluate import read_labels
+
+    ds, out = _dataset(), tmp_path / "not-yet" / "e.json"
+    assert main(["eval", "detector", "--data", str(ds), "--variants", "S1", "--limit", "10",
+                 "--input", "192", "256", "--out", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["input_hw"] == [192, 256] and r["head_model"].endswith("easyvis-head.onnx")
+    v = r["variants"]["S1"]
+    files = sorted((ds / "images" / "S1").glob("*.jpg"))[:10]
+    labels = [read_labels(ds / "labels" / "S1" / (f.stem + ".txt"), (480, 640)) for f in files]
+    assert v["images"] == 10
+    assert v["box"]["per_class"]["0"]["n_gt"] == sum(int((g.cls == 0).sum()) for g in labels)
+    assert v["box"]["per_class"]["1"]["n_gt"] == sum(int((g.cls == 1).sum()) for g in labels)
+    assert 0 < v["box"]["map50"] <= 1
+    assert f"wrote {out}" in capsys.readouterr().out

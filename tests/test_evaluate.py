@@ -236,13 +236,13 @@ def test_map_equals_pycocotools(seed):
 def test_register_eval_and_bench_commands():
     import argparse
 
-    from appliance import bench_detect, evaluate
+    from appliance import bench_detect, eval_detector
 
     p = argparse.ArgumentParser(prog="appliance")
     sub = p.add_subparsers(dest="command", required=True)
-    evaluate.register(sub)
+    eval_detector.register(sub)
     bench_detect.register(sub)
     a = p.parse_args(["eval", "detector", "--data", "runs/dataset", "--model", "m.onnx", "--out", "e.json"])
-    assert a.func is evaluate.cmd_eval_detector and a.model == "m.onnx" and a.variants == ["S1", "S2", "S3", "S4"]
+    assert a.func is eval_detector.cmd_eval_detector and a.model == "m.onnx" and a.variants == ["S1", "S2", "S3", "S4"]
     a = p.parse_args(["bench", "detector", "--sets", "30"])
     assert a.func is bench_detect.cmd_bench_detector and a.sets == 30
