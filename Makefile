@@ -50,4 +50,4 @@ model: train-env
 	    --init runs/train-m6/train/weights/last.pt
 	.venv-train/bin/appliance train --data runs/dataset-h2 --run runs/train-m8 --hours 1.8 \
 	    --init runs/train-m7/train/weights/last.pt --lr0 0.005 --export models/easyvis-pose.onnx
-	.venv-train/bin/appliance train-head --data runs/dataset-h2 --out models/easyvis-head.onnx --minutes 25
+	.venv-train/bin/appliance train-head --data runs/dataset-h2 --out models/easyvis-head.onnx --minutes 25 --jitter 4

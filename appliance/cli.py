@@ -194,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
     th.add_argument("--out", default="models/easyvis-head.onnx")
     th.add_argument("--minutes", type=float, default=25.0, help="wall-clock training budget")
     th.add_argument("--seed", type=int, default=0)
-    th.add_argument("--jitter", type=int, default=3, help="crops per labelled grasper, each placed with the detector's error")
+    th.add_argument("--jitter", type=int, default=4, help="crops per labelled grasper, each placed with the detector's error")
     th.add_argument("--width", type=int, default=8, help="channels of the first layer (x2, x4, x6 deeper)")
 
     from . import cli_more

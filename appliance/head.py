@@ -1,13 +1,15 @@
-"""The grasper head model: wrist and both jaw tips again, from a native-resolution crop
-turned so that the shaft points down.
+"""The grasper head model: wrist and both jaw tips again, from a crop turned so that the
+shaft points down and scaled so that every head has about one size.
 
-The pose model sees a whole 640x480 view at 288x224 and a tool head some 60 px across;
+The pose model sees a whole 640x480 view at 256x192 and a tool head some 60 px across;
 its wrist is 5-7 px off and its jaw tips collapse towards each other (their spread does
 not follow the opening, models/README.md). This second, small model sees only a 96x96
-crop at native resolution, centred ahead of the detected wrist and rotated by the image's
-shaft direction (shaft point -> wrist), so every head it sees has the same orientation:
-it regresses heatmaps for the wrist, jaw A (left in the crop, as ``dataset.order_jaws``
-names it) and jaw B, read out by soft-argmax. One batched call per frame set.
+crop, centred ahead of the detected wrist, rotated by the image's shaft direction (shaft
+point -> wrist) and scaled by how far the jaws reach from the wrist (``CropGeometry``), so
+every head it sees has the same orientation and size: it regresses heatmaps for the wrist,
+jaw A (left in the crop, as ``dataset.order_jaws`` names it) and jaw B, read out by
+soft-argmax. One batched call per frame set. The model's metadata says which geometry it
+was trained on.
 
 Shapes: ``wrist`` and ``axis`` (2,) image px / unit vector; an affine ``M`` (2, 3) maps
 image px to crop px; keypoints (3, 2) wrist, jaw A, jaw B.
@@ -23,19 +25,63 @@ import numpy as np
 from .errors import ModelError
 from .onnx_model import make_session
 
-CROP = 96          # crop side, px at native resolution
-AHEAD_PX = 24.0    # the crop centre lies this far from the wrist towards the jaws
-WRIST, JAW_A, JAW_B = range(3)
+CROP = 96          # crop side, crop px
+WRIST, JAW_A, JAW_B = range(3)                                  # the head model's outputs
+JAW_A_SLOT, JAW_B_SLOT, WRIST_SLOT, SHAFT_SLOT = range(4)       # the pose model's keypoints
+
+
+@dataclasses.dataclass(frozen=True)
+class CropGeometry:
+    """Where a head lands in its crop; a head model is trained on, and must be run with, one.
+
+    ``jaw_px`` None: crops at native resolution (scale 1), the first head model's. A number: each
+    crop is scaled so that the wrist -> jaw-midpoint distance, as the detection says it, becomes
+    this many crop px (clipped to ``scale_range``): a tool close to a camera, its jaws 100 px from
+    the wrist, fits the crop as a far one does (at scale 1, 14 % of S4's graspers had a jaw tip
+    outside it and came back tens of px off)."""
+
+    ahead_px: float = 24.0           # the crop centre lies this far (crop px) from the wrist towards the jaws
+    jaw_px: float | None = None
+    scale_range: tuple[float, float] = (0.25, 2.0)
+
+    def scale(self, kp: np.ndarray, conf: np.ndarray, threshold: float, box: np.ndarray | None = None) -> float:
+        """Crop px per image px for a detection: keypoints (4, 2), their confidences (4,), box (4,)."""
+        if self.jaw_px is None:
+            return 1.0
+        L = jaw_reach(kp, conf, threshold, box)
+        return 1.0 if L is None else float(np.clip(self.jaw_px / max(L, 1.0), *self.scale_range))
+
+
+NATIVE = CropGeometry()
+# what train_head.py trains on. S4, 300 images (models/README.md): jaw reach 34 crop px gave
+# grasper pose mAP50:95 0.195 and jaw p90 10.2 px, 28 gave 0.165 / 9.8 px, native crops 0.142 / 29.6
+SCALED = CropGeometry(ahead_px=17.0, jaw_px=34.0)
+# on S4's labels the shaft point (30 mm behind the wrist) lies 2.76x (median; 2.37-3.43 from
+# the 10th to the 90th percentile) as far from the wrist as the jaws' midpoint does; the pose
+# model's head box side is 3.1x that distance (median; its log spread 0.55, the jaws' 0.24)
+SHAFT_PER_JAW, BOX_PER_JAW = 2.76, 3.1
+
+
+def jaw_reach(kp: np.ndarray, conf: np.ndarray, threshold: float, box: np.ndarray | None = None) -> float | None:
+    """The image's wrist -> jaw-midpoint distance (px): from the jaws, else from the shaft point,
+    else from the box; None if none of them is known."""
+    if (conf[:3] >= threshold).all():
+        return float(np.hypot(*((kp[JAW_A_SLOT] + kp[JAW_B_SLOT]) / 2 - kp[WRIST_SLOT])))
+    if conf[WRIST_SLOT] >= threshold and conf[SHAFT_SLOT] >= threshold:
+        return float(np.hypot(*(kp[WRIST_SLOT] - kp[SHAFT_SLOT]))) / SHAFT_PER_JAW
+    if box is not None:
+        return float(np.sqrt(max((box[2] - box[0]) * (box[3] - box[1]), 0.0))) / BOX_PER_JAW
+    return None
 
 
 def crop_transform(wrist: np.ndarray, axis: np.ndarray, scale: float = 1.0,
-                   size: int = CROP, ahead: float = AHEAD_PX) -> np.ndarray:
-    """(2, 3) affine image px -> crop px: the shaft axis points down (+y) in the crop and the
-    wrist sits ``ahead`` px above the centre. A proper rotation (no mirror), so jaw A, left of
-    the image's shaft axis, stays left in the crop."""
+                   size: int = CROP, ahead: float = NATIVE.ahead_px) -> np.ndarray:
+    """(2, 3) affine image px -> crop px: ``scale`` crop px per image px, the shaft axis
+    pointing down (+y) in the crop and the wrist ``ahead`` crop px above the centre. A proper
+    rotation (no mirror), so jaw A, left of the image's shaft axis, stays left in the crop."""
     a = np.asarray(axis, float) / np.linalg.norm(axis)
     R = scale * np.array([[a[1], -a[0]], [a[0], a[1]]])
-    c = np.asarray(wrist, float) + ahead * a
+    c = np.asarray(wrist, float) + (ahead / scale) * a
     return np.hstack([R, (size / 2 - R @ c)[:, None]])
 
 
@@ -60,14 +106,51 @@ def head_axis(kp: np.ndarray, conf: np.ndarray, threshold: float) -> np.ndarray 
     shaft point): shaft point -> wrist, else wrist -> jaws' midpoint; None if neither is known."""
     if conf[2] < threshold:
         return None
+    jaws = (kp[0] + kp[1]) / 2 - kp[2] if (conf[:2] >= threshold).all() else None
     if conf[3] >= threshold:
         d = kp[2] - kp[3]
-    elif (conf[:2] >= threshold).all():
-        d = (kp[0] + kp[1]) / 2 - kp[2]
+        # a shaft point on the jaws' side of the wrist is a wrong one: the crop would turn the
+        # head away (S4, stage-6 pose model: 1 of 144 graspers)
+        if jaws is not None and float(d @ jaws) < 0:
+            d = jaws
+    elif jaws is not None:
+        d = jaws
     else:
         return None
     n = float(np.hypot(*d))
     return d / n if n > 1.0 else None
+
+
+GEOMETRY_KEY = "easyvis_head_crop"   # ONNX metadata: the CropGeometry the model was trained on
+
+
+def read_geometry(session, path: Path) -> CropGeometry:
+    """A head model's crop geometry from its metadata; none written: the first model's (NATIVE)."""
+    import json
+
+    raw = session.get_modelmeta().custom_metadata_map.get(GEOMETRY_KEY)
+    if raw is None:
+        return NATIVE
+    try:
+        d = json.loads(raw)
+        return CropGeometry(float(d["ahead_px"]), None if d["jaw_px"] is None else float(d["jaw_px"]),
+                            tuple(float(x) for x in d["scale_range"]))
+    except (ValueError, KeyError, TypeError):
+        raise ModelError(f"{path}: metadata {GEOMETRY_KEY!r} = {raw!r} is not a crop geometry "
+                         "(ahead_px, jaw_px, scale_range); retrain it with `appliance train-head`") from None
+
+
+def write_geometry(path: Path, geometry: CropGeometry) -> None:
+    """Write ``geometry`` into the ONNX file's metadata (train_head.py, after export)."""
+    import json
+
+    import onnx
+
+    m = onnx.load(str(path))
+    entry = next((p for p in m.metadata_props if p.key == GEOMETRY_KEY), None) or m.metadata_props.add()
+    entry.key = GEOMETRY_KEY
+    entry.value = json.dumps(dataclasses.asdict(geometry))
+    onnx.save(m, str(path))
 
 
 class HeadModel:
@@ -91,6 +174,7 @@ class HeadModel:
             raise ModelError(f"{self.path}: a head model takes (N, 3, {CROP}, {CROP}) and gives (N, 3, 2); "
                              f"this one takes {inp.shape} and gives {out.shape}")
         self.input_name = inp.name
+        self.geometry = read_geometry(self.session, self.path)
         self._batch = np.empty((0, 3, CROP, CROP), np.float32)
 
     def predict(self, crops: np.ndarray) -> np.ndarray:
@@ -117,7 +201,8 @@ class HeadModel:
                 a = head_axis(kp, conf, threshold)
                 if a is None:
                     continue
-                M = crop_transform(kp[2], a)
+                g = self.geometry
+                M = crop_transform(kp[2], a, g.scale(kp, conf, threshold, np.asarray(d.box, float)), ahead=g.ahead_px)
                 jobs.append((v, i, d, M))
                 crops.append(cut(im, M))
         if not jobs:

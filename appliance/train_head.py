@@ -2,13 +2,16 @@
 
 The ``[train]`` extra's torch, CPU only. Samples are the dataset's grasper labels, each cut
 ``jitter`` times around its labelled wrist with the detector's kind of error (wrist a few
-px off, shaft direction some degrees off, a little scale), so the model learns to correct
-the pose model's keypoints, not to repeat the label it was centred on.
+px off, shaft direction some degrees off, the head's size misjudged), so the model learns to
+correct the pose model's keypoints, not to repeat the label it was centred on. Crops are cut
+as ``head.SCALED`` says (the head's size normalised), and that geometry is written into the
+exported model's metadata for ``HeadModel`` to cut its crops the same way.
 
     appliance train-head --data runs/dataset-h2 --out models/easyvis-head.onnx --minutes 20
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -17,9 +20,12 @@ import cv2
 import numpy as np
 
 from .errors import ApplianceError
-from .head import CROP, crop_transform, cut, to_crop
+from .head import CROP, SCALED, CropGeometry, crop_transform, cut, to_crop, write_geometry
 
-CENTRE_SIGMA_PX, ANGLE_SIGMA_DEG, SCALE_SIGMA = 5.0, 8.0, 0.08
+# the pose model's errors, as the crops are jittered with them: the wrist (crop px, so in image
+# px it grows with the head), the shaft direction, and log(jaw reach) (S4, stage-6 pose model:
+# its wrist -> jaw-midpoint distance is 0.24 off in log, median 0.006)
+CENTRE_SIGMA_PX, ANGLE_SIGMA_DEG, SCALE_SIGMA = 5.0, 8.0, 0.25
 
 
 def _labels(path: Path, w: int, h: int) -> list[np.ndarray]:
@@ -35,7 +41,8 @@ def _labels(path: Path, w: int, h: int) -> list[np.ndarray]:
     return out
 
 
-def samples(data: Path, split: str, jitter: int, seed: int, limit: int = 0):
+def samples(data: Path, split: str, jitter: int, seed: int, limit: int = 0,
+            geometry: CropGeometry = SCALED):
     """(N, 96, 96, 3) uint8 crops and (N, 3, 2) float32 targets (wrist, jaw A, jaw B crop px)."""
     rng = np.random.default_rng(seed)
     images = sorted((Path(data) / "images" / split).glob("*.jpg"))
@@ -59,10 +66,15 @@ def samples(data: Path, split: str, jitter: int, seed: int, limit: int = 0):
             if np.hypot(*axis) < 2:
                 continue
             base = np.arctan2(axis[1], axis[0])
+            conf = np.array([1.0, 1.0, 1.0, 0.0])
             for _ in range(jitter):
                 ang = base + np.radians(rng.normal(0, ANGLE_SIGMA_DEG))
-                M = crop_transform(wrist + rng.normal(0, CENTRE_SIGMA_PX, 2), np.array([np.cos(ang), np.sin(ang)]),
-                                   scale=float(np.exp(rng.normal(0, SCALE_SIGMA))))
+                # the scale the detector's jaws would give: the labelled ones, their reach misjudged
+                mid = (kp[0, :2] + kp[1, :2]) / 2
+                seen = wrist + (mid - wrist) * float(np.exp(rng.normal(0, SCALE_SIGMA)))
+                s = geometry.scale(np.array([seen, seen, wrist, wrist]), conf, 0.5)
+                M = crop_transform(wrist + rng.normal(0, CENTRE_SIGMA_PX, 2) / s, np.array([np.cos(ang), np.sin(ang)]),
+                                   scale=s, ahead=geometry.ahead_px)
                 q = to_crop(M, kp[:3, :2])
                 if not ((q > 1) & (q < CROP - 1)).all():
                     continue
@@ -119,7 +131,7 @@ def _errors(pred: np.ndarray, target: np.ndarray) -> dict:
     return {"wrist_px": float(np.median(d[:, 0])), "jaw_px": float(np.median(jaw)), "n": int(len(d))}
 
 
-def train(data: Path, out: Path, minutes: float, seed: int = 0, jitter: int = 3,
+def train(data: Path, out: Path, minutes: float, seed: int = 0, jitter: int = 4,
           val_split: str = "S4", width: int = 16, log=print) -> dict:
     import torch
 
@@ -171,13 +183,15 @@ def train(data: Path, out: Path, minutes: float, seed: int = 0, jitter: int = 3,
     torch.onnx.export(net, torch.zeros(1, 3, CROP, CROP), str(out), input_names=["crops"],
                       output_names=["keypoints"], dynamic_axes={"crops": {0: "n"}, "keypoints": {0: "n"}},
                       opset_version=17, dynamo=False)
+    write_geometry(out, SCALED)
     from .train import sha256
 
     report = {"model": str(out), "sha256": sha256(out),
               "parameters": int(sum(p.numel() for p in net.parameters())), "train_samples": len(X),
               "val_split": val_split, "val_samples": len(Xv), "minutes": (time.time() - t_train) / 60,
               "epochs": epoch, "steps": step, "seed": seed, "jitter": jitter, "width": width,
-              "jitter_sigma": {"centre_px": CENTRE_SIGMA_PX, "angle_deg": ANGLE_SIGMA_DEG, "scale": SCALE_SIGMA},
+              "jitter_sigma": {"centre_crop_px": CENTRE_SIGMA_PX, "angle_deg": ANGLE_SIGMA_DEG, "log_jaw_reach": SCALE_SIGMA},
+              "geometry": dataclasses.asdict(SCALED),
               "final": history[-1] if history else None, "history": history}
     out.with_suffix(".json").write_text(json.dumps(report, indent=1) + "\n")
     return report

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from appliance.errors import ModelError
-from appliance.head import CROP, HeadModel, crop_transform, cut, head_axis, to_crop, to_image
+from appliance.head import (CROP, NATIVE, SCALED, SHAFT_PER_JAW, CropGeometry, HeadModel, crop_transform, cut,
+                            head_axis, jaw_reach, to_crop, to_image)
 
 REPO = Path(__file__).resolve().parents[1]
 HEAD = REPO / "models" / "easyvis-head.onnx"
@@ -28,6 +29,32 @@ def test_crop_turns_the_shaft_down_and_keeps_left_left():
     assert to_image(M, to_crop(M, p)) == pytest.approx(p)
 
 
+def test_scaled_crop_puts_the_wrist_ahead_px_above_the_centre_in_crop_px():
+    wrist, axis = np.array([300.0, 200.0]), np.array([0.0, -1.0])
+    M = crop_transform(wrist, axis, scale=0.5, ahead=14.0)
+    assert np.linalg.det(M[:, :2]) == pytest.approx(0.25)
+    assert to_crop(M, wrist) == pytest.approx([CROP / 2, CROP / 2 - 14.0])
+    assert to_crop(M, wrist + 40 * axis) - to_crop(M, wrist) == pytest.approx([0.0, 20.0])
+
+
+def test_the_crop_scale_brings_the_jaw_reach_to_the_geometry_s_size():
+    kp = np.array([[95.0, 140], [105, 140], [100, 100], [100, 0]])   # jaws 40 px from the wrist
+    ones = np.ones(4)
+    assert jaw_reach(kp, ones, 0.3) == pytest.approx(40.0)
+    # no jaws: the shaft point's distance, then the box side, by their measured ratios
+    assert jaw_reach(kp, np.array([0.1, 1, 1, 1]), 0.3) == pytest.approx(100.0 / SHAFT_PER_JAW)
+    box = np.array([80.0, 90, 120, 150])
+    assert jaw_reach(kp, np.array([0.1, 1, 1, 0.1]), 0.3, box) == pytest.approx(np.sqrt(40 * 60) / 3.1)
+    assert jaw_reach(kp, np.array([0.1, 1, 1, 0.1]), 0.3) is None
+    g = CropGeometry(ahead_px=14.0, jaw_px=28.0, scale_range=(0.25, 2.0))
+    assert g.scale(kp, ones, 0.3) == pytest.approx(0.7)
+    far = kp.copy()
+    far[:2, 1] = 101.0                       # jaws 1 px from the wrist: clipped, not 28x
+    assert g.scale(far, ones, 0.3) == pytest.approx(2.0)
+    assert g.scale(kp, np.zeros(4), 0.3) == 1.0      # nothing known: native resolution
+    assert NATIVE.scale(kp, ones, 0.3) == 1.0
+
+
 def test_cut_samples_the_image_where_the_transform_says():
     im = np.zeros((480, 640, 3), np.uint8)
     im[190:211, 290:311] = 255                                   # a white square at (300, 200)
@@ -44,6 +71,11 @@ def test_head_axis_from_the_shaft_point_or_the_jaws():
     assert head_axis(kp, np.array([1, 1, 1, 0.1]), 0.3) == pytest.approx([0, 1])
     assert head_axis(kp, np.array([1, 1, 0.1, 1]), 0.3) is None
     assert head_axis(kp, np.array([0.1, 1, 1, 0.1]), 0.3) is None
+    # a shaft point on the jaws' side of the wrist is not believed: the jaws give the direction
+    wrong = kp.copy()
+    wrong[3] = [130.0, 45.0]
+    assert head_axis(wrong, np.ones(4), 0.3) == pytest.approx([0, 1])
+    assert head_axis(wrong, np.array([0.1, 1, 1, 1]), 0.3) == pytest.approx(np.array([-25.0, -15.0]) / np.hypot(25, 15))
 
 
 def test_bad_head_model_files_say_what_is_wrong(tmp_path):
@@ -55,6 +87,16 @@ def test_bad_head_model_files_say_what_is_wrong(tmp_path):
         HeadModel(bad)
     with pytest.raises(ModelError, match=r"a head model takes \(N, 3, 96, 96\)"):
         HeadModel(POSE)          # the pose model is a valid ONNX file of the wrong kind
+
+
+@pytest.mark.skipif(not HEAD.is_file(), reason="models/easyvis-head.onnx not built")
+def test_the_shipped_head_model_says_its_crop_geometry():
+    assert HeadModel(HEAD).geometry == SCALED and SCALED.jaw_px is not None
+    # a model with no geometry in its metadata is the first head model: native-resolution crops
+    from appliance.head import read_geometry
+    from appliance.onnx_model import make_session
+
+    assert read_geometry(make_session(POSE, ["CPUExecutionProvider"], 1, spin=False), POSE) == NATIVE
 
 
 @pytest.mark.skipif(not HEAD.is_file(), reason="models/easyvis-head.onnx not built")
