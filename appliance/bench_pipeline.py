@@ -190,7 +190,8 @@ def _accuracy_line(a: dict | None) -> str:
     if not a or not a.get("tool_poses"):
         return ""
     return (f"    published poses against the truth ({a['tool_poses']}), median: wrist {a['wrist_median']:.2f} mm, "
-            f"jaws {a['jaw_median']:.2f} mm, shaft {a['shaft_deg_median'] or float('nan'):.2f} deg\n")
+            f"jaws {a['jaw_median'] or float('nan'):.2f} mm, shaft {a['shaft_deg_median'] or float('nan'):.2f} deg"
+            + (f"; {a['jaws_unknown']} with their jaws unknown" if a.get("jaws_unknown") else "") + "\n")
 
 
 def format_result(r: dict) -> str:

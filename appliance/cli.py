@@ -9,6 +9,7 @@ from pathlib import Path
 
 from drivers.source import SourceError
 
+from . import report_file
 from .errors import ApplianceError
 
 
@@ -37,6 +38,9 @@ def cmd_snapshot(args) -> int:
     from .sim.motion import motion
 
     cfg = _config(args)
+    out = report_file.prepare(args.out)
+    if out.suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise ApplianceError(f"--out {out}: name a .png or .jpg file for the contact sheet")
     rig = build_rig(cfg)
     sim = Simulator(rig)
     fs = sim.render(motion(cfg.sim.graspers, cfg.sim.seed, cfg.sim.marker).scene(args.time))
@@ -47,7 +51,8 @@ def cmd_snapshot(args) -> int:
     sheet = np.vstack([np.hstack(ims[i:i + cols]) for i in range(0, len(ims), cols)])
     if args.scale != 1:
         sheet = cv2.resize(sheet, None, fx=args.scale, fy=args.scale, interpolation=cv2.INTER_AREA)
-    cv2.imwrite(args.out, sheet)
+    if not cv2.imwrite(str(out), sheet):
+        raise ApplianceError(f"--out {out}: the contact sheet could not be written; name a file in a writable folder")
     print(f"wrote {args.out}: {len(rig)} views of the simulated box at t={args.time:.2f} s")
     return 0
 

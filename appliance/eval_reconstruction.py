@@ -173,7 +173,8 @@ def pose_errors() -> dict[str, list[float]]:
 
 def score_poses(rec, truth, err: dict[str, list[float]]) -> None:
     """Append each published (not held) tool's errors against the nearest true tool: wrist mm,
-    jaw mm (the worse tip, in the better order), shaft and jaw-angle degrees."""
+    jaw mm (the worse tip, in the better order; none where the pose's jaws are unknown), shaft
+    and jaw-angle degrees."""
     for t in rec.tools:
         k = t.keypoints_mm
         if t.held or not np.isfinite(k[2]).all() or not len(truth.keypoints_3d):
@@ -183,7 +184,8 @@ def score_poses(rec, truth, err: dict[str, list[float]]) -> None:
         err["wrist"].append(np.linalg.norm(k[2] - g[2]))
         jaw = min(np.linalg.norm(k[[0, 1]] - g[[0, 1]], axis=1).max(),
                   np.linalg.norm(k[[1, 0]] - g[[0, 1]], axis=1).max())
-        err["jaw"].append(jaw)
+        if np.isfinite(jaw):        # jaws published as unknown (null) are counted, not scored
+            err["jaw"].append(jaw)
         if np.isfinite(t.shaft_dir).all():
             err["shaft_deg"].append(_axis_deg(t.shaft_dir, truth.shaft_axis[j]))
         if np.isfinite(t.jaw_angle_deg):
@@ -191,7 +193,7 @@ def score_poses(rec, truth, err: dict[str, list[float]]) -> None:
 
 
 def pose_medians(err: dict[str, list[float]]) -> dict:
-    out: dict = {"tool_poses": len(err["wrist"])}
+    out: dict = {"tool_poses": len(err["wrist"]), "jaws_unknown": len(err["wrist"]) - len(err["jaw"])}
     for k_, v in err.items():
         v = np.asarray(v, float)
         out[f"{k_}_median"] = float(np.median(v)) if v.size else None

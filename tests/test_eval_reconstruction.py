@@ -2,6 +2,8 @@
 exact detections, the perturbed rig, and the published-pose rows."""
 import math
 
+import numpy as np
+
 import pytest
 
 from appliance.eval_reconstruction import evaluate, format_table
@@ -41,3 +43,24 @@ def test_a_perturbed_rig_shows_in_the_numbers():
     assert 0.2 < five["BPE_PD"] < 5.0
     assert 0.05 < five["wrist_median"] < 3.0
     assert r["perturbation"] == {"rot_deg": 0.2, "trans_mm": 0.3}
+
+
+def test_published_poses_with_unknown_jaws_are_counted_not_scored():
+    from types import SimpleNamespace
+
+    from appliance.eval_reconstruction import pose_errors, pose_medians, score_poses
+
+    g = np.array([[10.0, 0, 0], [-10.0, 0, 0], [0, 0, 20], [0, 0, 50]])
+    truth = SimpleNamespace(keypoints_3d=g[None], shaft_axis=np.array([[0.0, 0, 1]]), opening_deg=np.array([30.0]))
+
+    def tool(k):
+        return SimpleNamespace(keypoints_mm=k, held=False, shaft_dir=np.array([0.0, 0, 1]), jaw_angle_deg=31.0)
+
+    known = g + [0.0, 0, 1]                  # 1 mm off everywhere
+    unknown = known.copy()
+    unknown[:2] = np.nan                      # published with jaws null
+    err = pose_errors()
+    score_poses(SimpleNamespace(tools=[tool(known), tool(unknown)]), truth, err)
+    m = pose_medians(err)
+    assert m["tool_poses"] == 2 and m["jaws_unknown"] == 1
+    assert m["wrist_median"] == pytest.approx(1.0) and m["jaw_median"] == pytest.approx(1.0)

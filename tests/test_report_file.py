@@ -38,3 +38,14 @@ def test_a_bad_out_stops_the_command_before_it_runs(tmp_path, capsys, cmd):
     err = capsys.readouterr().err
     assert err.startswith(f"appliance: error: --out {f}/r.json: cannot write the report there")
     assert "Traceback" not in err
+
+
+def test_snapshot_writes_the_contact_sheet_and_refuses_a_name_it_cannot(tmp_path, capsys):
+    import cv2
+
+    out = tmp_path / "sheets" / "box.png"
+    assert main(["snapshot", "--out", str(out), "--scale", "0.25"]) == 0
+    sheet = cv2.imread(str(out))
+    assert sheet.shape == (120, 800, 3) and sheet.std() > 5        # 5 views of 640x480 side by side
+    assert main(["snapshot", "--out", str(tmp_path / "box.txt")]) == 2
+    assert capsys.readouterr().err == f"appliance: error: --out {tmp_path / 'box.txt'}: name a .png or .jpg file for the contact sheet\n"
