@@ -67,10 +67,10 @@ def samples(data: Path, split: str, jitter: int, seed: int, limit: int = 0,
                 continue
             base = np.arctan2(axis[1], axis[0])
             conf = np.array([1.0, 1.0, 1.0, 0.0])
+            mid = (kp[0, :2] + kp[1, :2]) / 2
             for _ in range(jitter):
                 ang = base + np.radians(rng.normal(0, ANGLE_SIGMA_DEG))
                 # the scale the detector's jaws would give: the labelled ones, their reach misjudged
-                mid = (kp[0, :2] + kp[1, :2]) / 2
                 seen = wrist + (mid - wrist) * float(np.exp(rng.normal(0, SCALE_SIGMA)))
                 s = geometry.scale(np.array([seen, seen, wrist, wrist]), conf, 0.5)
                 M = crop_transform(wrist + rng.normal(0, CENTRE_SIGMA_PX, 2) / s, np.array([np.cos(ang), np.sin(ang)]),
@@ -132,14 +132,14 @@ def _errors(pred: np.ndarray, target: np.ndarray) -> dict:
 
 
 def train(data: Path, out: Path, minutes: float, seed: int = 0, jitter: int = 4,
-          val_split: str = "S4", width: int = 16, log=print) -> dict:
+          val_split: str = "S4", width: int = 16, log=print, geometry: CropGeometry = SCALED) -> dict:
     import torch
 
     torch.manual_seed(seed)
     torch.set_num_threads(2)
     t0 = time.time()
-    X, Y = samples(data, "train", jitter, seed)
-    Xv, Yv = samples(data, val_split, 1, seed + 1)
+    X, Y = samples(data, "train", jitter, seed, geometry=geometry)
+    Xv, Yv = samples(data, val_split, 1, seed + 1, geometry=geometry)
     log(f"head samples: {len(X)} train, {len(Xv)} {val_split} ({time.time() - t0:.0f} s)")
     net = _net(width)
     opt = torch.optim.AdamW(net.parameters(), lr=2e-3, weight_decay=1e-4)
@@ -183,7 +183,7 @@ def train(data: Path, out: Path, minutes: float, seed: int = 0, jitter: int = 4,
     torch.onnx.export(net, torch.zeros(1, 3, CROP, CROP), str(out), input_names=["crops"],
                       output_names=["keypoints"], dynamic_axes={"crops": {0: "n"}, "keypoints": {0: "n"}},
                       opset_version=17, dynamo=False)
-    write_geometry(out, SCALED)
+    write_geometry(out, geometry)   # the crops it was trained on, for HeadModel to cut the same
     from .train import sha256
 
     report = {"model": str(out), "sha256": sha256(out),
@@ -191,7 +191,7 @@ def train(data: Path, out: Path, minutes: float, seed: int = 0, jitter: int = 4,
               "val_split": val_split, "val_samples": len(Xv), "minutes": (time.time() - t_train) / 60,
               "epochs": epoch, "steps": step, "seed": seed, "jitter": jitter, "width": width,
               "jitter_sigma": {"centre_crop_px": CENTRE_SIGMA_PX, "angle_deg": ANGLE_SIGMA_DEG, "log_jaw_reach": SCALE_SIGMA},
-              "geometry": dataclasses.asdict(SCALED),
+              "geometry": dataclasses.asdict(geometry),
               "final": history[-1] if history else None, "history": history}
     out.with_suffix(".json").write_text(json.dumps(report, indent=1) + "\n")
     return report
