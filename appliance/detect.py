@@ -57,7 +57,8 @@ class Detection:
     """One object in one view, in that view's image pixels.
 
     box: (4,) x0 y0 x1 y1; keypoints: (K, 2) x y; kpt_conf: (K,) in [0, 1].
-    Arrays are read-only.
+    Arrays are read-only. head_peak: how sure the head model was of the wrist and jaw tips
+    it placed (head.add_peaks), NaN where it did not place them.
     """
 
     cls: int
@@ -65,6 +66,7 @@ class Detection:
     box: np.ndarray
     keypoints: np.ndarray
     kpt_conf: np.ndarray
+    head_peak: float = float("nan")
 
 
 def rect_input(frame_hw: tuple[int, int], imgsz: tuple[int, int], stride: int) -> tuple[int, int]:

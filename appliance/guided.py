@@ -35,10 +35,11 @@ model alone follows each tracked tool: its crop is placed where the tool's wrist
 project from the last frame set, once more where the head model then puts the wrist (if that
 is more than ``settle_px`` away), and its wrist and jaw tips are that view's detection (the
 shaft point, the tracker's own, is not). A 96x96 crop costs a fraction of a 160x224 window.
-The head model cannot say that a tool has gone, so it follows a tool only in views where the
-pose model found it within ``full_every`` frame sets, never a held one; a tool stays tracked
-only while the pose model finds it in ``min_views`` views within ``full_every`` frame sets;
-otherwise every view looks again.
+The head model says only weakly that a tool has gone (its heatmaps spread out: a crop whose
+mean peak is below ``follow_min_peak`` gives no detection), so it also follows a tool only in
+views where the pose model found it within ``full_every`` frame sets, never a held one; a tool
+stays tracked only while the pose model finds it in ``min_views`` views within ``full_every``
+frame sets; otherwise every view looks again.
 
 ``defer_full`` (staggered, with the head model following): a tracked frame set's staggered whole
 frames are not run in ``detect_frameset`` but in ``observe``, once the frame set's pose is out;
@@ -79,6 +80,14 @@ class GuidedStage:
         # 300, 5 views, full_every 8: detect 16.0 against 17.2 ms median, jaws 0.88 / wrist
         # 0.66 mm against 0.93 / 0.66 mm (never again: 15.8 ms, 0.86 / 0.65 mm)
         self.settle_px = 4.0
+        # a followed head whose heatmaps' mean peak (head.add_peaks) is below this has gone: the
+        # head model alone would follow a withdrawn tool's last place, and the tracker keep a
+        # phantom there. Fake clip, 10 views, 300 frame sets: 95 % of the followed crops within
+        # 10 px of the true wrist pass, 13 % of those more than 30 px off. detect_modes --frames
+        # 300, shipped mode, 0 / 0.1 / 0.15 / 0.2: 5 views jaws 0.87 / 0.80 / 0.79 / 0.74 mm,
+        # wrist 0.64 / 0.60 / 0.59 / 0.58 mm; 10 views jaws 0.63 / 0.47 / 0.47 / 0.50 mm, wrist
+        # 0.39 / 0.34 / 0.33 / 0.34 mm, tracked tools 1.13 / 0.93 / 0.90 / 0.91 (0.83 in view)
+        self.follow_min_peak = 0.15
         self.max_windows = int(max_windows)   # 0: one per tracked tool in every view it is in
         self.views_skipped = 0
         # view -> (frame set, (n, 2) wrists) of the graspers no tracked tool explained in its whole frame
@@ -226,7 +235,7 @@ class GuidedStage:
                   starts: list[list[np.ndarray]]) -> list[list[Detection]]:
         """The followed graspers as detections, their shaft points left out (kpt_conf 0: the
         tracker's, not a measurement); a wrist found far from where the tool was, or off the
-        image, is not this tool."""
+        image, or a head the head model is unsure of (``follow_min_peak``), is not this tool."""
         reach = self.gate * min(self.detector.window_hw)
         out = []
         for v, (dets, start) in enumerate(zip(placed, starts)):
@@ -236,6 +245,7 @@ class GuidedStage:
                                                                 d.keypoints[:3].max(axis=0) + 8]))
                         for d, p in zip(dets, start)
                         if np.hypot(*(d.keypoints[WRIST] - p)) <= reach
+                        and not d.head_peak < self.follow_min_peak      # NaN: a model without peaks
                         and 0 <= d.keypoints[WRIST, 0] < fw and 0 <= d.keypoints[WRIST, 1] < fh])
             self.followed += len(out[v])
         return out

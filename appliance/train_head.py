@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from .errors import ApplianceError
-from .head import CROP, SCALED, CropGeometry, crop_transform, cut, to_crop, write_geometry
+from .head import CROP, SCALED, CropGeometry, add_peaks, crop_transform, cut, to_crop, write_geometry
 
 # the pose model's errors, as the crops are jittered with them: the wrist (crop px, so in image
 # px it grows with the head), the shaft direction, and log(jaw reach) (S4, stage-6 pose model:
@@ -184,6 +184,7 @@ def train(data: Path, out: Path, minutes: float, seed: int = 0, jitter: int = 4,
                       output_names=["keypoints"], dynamic_axes={"crops": {0: "n"}, "keypoints": {0: "n"}},
                       opset_version=17, dynamo=False)
     write_geometry(out, geometry)   # the crops it was trained on, for HeadModel to cut the same
+    add_peaks(out)                  # how sure it is: the guided stage stops following a lost head
     from .train import sha256
 
     report = {"model": str(out), "sha256": sha256(out),

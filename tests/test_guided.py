@@ -46,11 +46,11 @@ def _frames(n=5):
                                            for i in range(n)])
 
 
-def _rec(points_mm):
+def _rec(points_mm, shaft_dir=(0, 0, 1.0)):
     tools = []
     for X in points_mm:
         X = np.asarray(X, float)
-        tools.append(ToolEstimate(X, np.ones((4, 5), bool), np.zeros(4), np.array([0, 0, 1.0]), 30.0,
+        tools.append(ToolEstimate(X, np.ones((4, 5), bool), np.zeros(4), np.array(shaft_dir, float), 30.0,
                                   np.zeros((5, 4, 2))))
     return Reconstruction(tuple(tools), (), 0.0, 0)
 
@@ -338,6 +338,44 @@ def test_pose_every_follows_with_the_head_model_only_where_the_pose_model_found_
     st.observe(dataclasses.replace(held, tools=(dataclasses.replace(held.tools[0], held=True),)))
     *_, follow, _ = st._plan_for(SimpleNamespace(images=fs.images))
     assert follow == []
+
+
+def test_a_followed_tool_that_has_gone_is_not_followed_on(sim5, rig5):
+    """Between full passes the head model alone follows a tracked tool. Once the tool is
+    withdrawn its crops hold only the box floor; their heatmaps spread out (head.add_peaks), so
+    no detection is made of them and the tracker holds the tool, then drops it, instead of
+    keeping a phantom tool where it was (the fake clip, 10 views: 44 such poses in 300 frame
+    sets before)."""
+    import dataclasses
+
+    from appliance.sim.motion import BeanDrop
+    from test_head import HEAD as HEAD_MODEL, POSE
+
+    if not HEAD_MODEL.is_file():
+        pytest.skip(f"no shipped head model at {HEAD_MODEL}")
+    det = Detector(POSE, input_hw=(192, 256), window_hw=(160, 224), head_model=HEAD_MODEL)
+    assert det.head.has_peaks
+    scene = BeanDrop(seed=3).scene(2.0)
+    there = sim5.render(scene)
+    gone = sim5.render(dataclasses.replace(scene, graspers=()))
+    truth = there.truth.keypoints_3d[0]
+
+    def followed(images, gate=None):
+        st = GuidedStage(det, rig5, full_every=4, staggered=True, pose_every=0)
+        st.follow_min_peak = st.follow_min_peak if gate is None else gate
+        st.detect_frameset(SimpleNamespace(images=lambda: there.images))     # k = 1: whole frames
+        st.observe(_rec([truth], shaft_dir=-there.truth.shaft_axis[0]))     # found everywhere
+        *_, follow, _ = st._plan_for(SimpleNamespace(images=lambda: images))
+        assert len(follow) >= 3, follow
+        out = st.detect_frameset(SimpleNamespace(images=lambda: images))
+        return {v: [d for d in o if d.cls == 0 and d.kpt_conf[3] == 0] for v, o in enumerate(out)}
+
+    seen = followed(there.images)
+    near = [v for v, ds in seen.items() for d in ds
+            if np.linalg.norm(d.keypoints[2] - there.truth.keypoints_2d[v, 0, 2]) <= 6.0]
+    assert len(near) >= 3 and all(d.head_peak >= 0.15 for ds in seen.values() for d in ds), seen
+    assert sum(map(len, followed(gone.images).values())) == 0
+    assert sum(map(len, followed(gone.images, 0.0).values())) >= 3     # what the gate stops
 
 
 def test_pose_every_needs_a_head_model(fixed_one, rig):

@@ -131,3 +131,38 @@ def test_head_model_brings_keypoints_nearer_the_truth(sim5):
     plain_e, head_e = np.median(err["plain"], axis=0), np.median(err["head"], axis=0)
     assert head_e[0] < 0.7 * plain_e[0]      # wrist
     assert head_e[1] < 0.6 * plain_e[1]      # jaw tips
+
+
+@pytest.mark.skipif(not HEAD.is_file(), reason="models/easyvis-head.onnx not built")
+def test_add_peaks_keeps_the_keypoints_and_a_model_without_peaks_still_runs(tmp_path):
+    """The shipped head model has its heatmaps' peaks as a second output (add_peaks, from the
+    same weights); a head model without them (the first ones) runs as before, with NaN peaks."""
+    onnx = pytest.importorskip("onnx", reason="the training extra (onnx) edits ONNX graphs")
+    from appliance.detect import Detection
+    from appliance.head import PEAKS, add_peaks
+
+    shipped = HeadModel(HEAD)
+    assert shipped.has_peaks and shipped.outputs == ["keypoints", PEAKS]
+    m = onnx.load(str(HEAD))
+    m.graph.node.remove(next(n for n in m.graph.node if PEAKS in n.output))
+    m.graph.output.remove(next(o for o in m.graph.output if o.name == PEAKS))
+    old_path = tmp_path / "old-head.onnx"
+    onnx.save(m, str(old_path))
+    old = HeadModel(old_path)
+    crops = np.random.default_rng(0).integers(0, 256, (3, CROP, CROP, 3), np.uint8)
+    q_old, p_old = old.predict(crops)
+    q, p = shipped.predict(crops)
+    assert not old.has_peaks and np.isnan(p_old).all() and np.isfinite(p).all()
+    np.testing.assert_array_equal(q_old, q)
+    image = np.full((480, 640, 3), 90, np.uint8)
+    dets = [[Detection(0, 0.9, np.array([280.0, 180.0, 360.0, 260.0]),
+                       np.array([[310.0, 250.0], [330.0, 250.0], [320.0, 220.0], [320.0, 160.0]]), np.ones(4))]]
+    assert old.refine([image], dets) == 1 and np.isnan(dets[0][0].head_peak)
+    add_peaks(old_path)
+    add_peaks(old_path)                                   # a second time changes nothing
+    again = HeadModel(old_path)
+    assert again.outputs == ["keypoints", PEAKS]
+    q2, p2 = again.predict(crops)
+    np.testing.assert_array_equal(q2, q)
+    np.testing.assert_allclose(p2, p, rtol=1e-6)
+    assert shipped.refine([image], dets) == 1 and 0 < dets[0][0].head_peak < 1
