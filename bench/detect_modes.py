@@ -7,7 +7,8 @@ Modes: full passes (with and without the refine pass), tracker-guided (a full pa
 every N frame sets, windows between; appliance/guided.py) with two window sizes,
 staggered full passes, and another full-pass input. The reconstruction is the
 config's (its trocar ports and jaw model too), and so is the head model. Per mode: full and window passes run, tracked tools
-per frame set (the clip has one), median 3D error of the jaw tips and wrist (mm) and
+per frame set (the clip has one), phantoms (live poses, not held ones, whose wrist is more
+than 15 mm from every true wrist), median 3D error of the jaw tips and wrist (mm) and
 of the shaft direction (degrees), the correlation of the measured jaw opening with the true
 one (r), detect time median and p90 (ms). The config's views, 640x480.
 """
@@ -81,6 +82,9 @@ MODES = [
 ]
 
 
+PHANTOM_MM = 15.0   # a live pose's wrist farther than this from every true wrist is a phantom
+
+
 def _corr(pairs) -> float:
     """Pearson correlation of (measured, true) pairs that are both finite; NaN if too few."""
     a = np.array([p for p in pairs if np.isfinite(p).all()], float).reshape(-1, 2)
@@ -116,6 +120,7 @@ def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
         rec, tracker = Reconstructor.from_config(rig, cfg), Tracker.from_config(cfg)  # the config's ports, smoothing
         err, ms, tools, observe_ms = {"jaw_mm": [], "wrist_mm": [], "shaft_deg": []}, [], [], []
         angles = []     # (measured, true) jaw opening, degrees
+        phantoms = 0
         for i in range(frames):
             fs = SimpleNamespace(images=lambda i=i: images[i])
             t0 = time.perf_counter()
@@ -127,6 +132,8 @@ def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
             observe_ms.append((time.perf_counter() - t0) * 1e3)
             tools.append(len(r.tools))
             truth = clip.truths[i]
+            phantoms += sum(not t.held and not (np.linalg.norm(truth.keypoints_3d[:, 2] - t.keypoints_mm[2], axis=1)
+                                                <= PHANTOM_MM).any() for t in r.tools)
             for t in r.tools:
                 for key, e in zip(err, _errors(t, truth.keypoints_3d)):
                     err[key].append(e)
@@ -135,13 +142,13 @@ def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
         row = {"mode": name, "full_passes": getattr(stage, "full_passes", frames),
                "window_passes": getattr(stage, "window_passes", 0),
                "views_read": 1 - getattr(stage, "views_skipped", 0) / (frames * len(rig)), "tools_per_frame": float(np.mean(tools)),
-               "tools_in_view_per_frame": float(np.mean(in_view)),
+               "tools_in_view_per_frame": float(np.mean(in_view)), "phantoms": int(phantoms),
                **{k: float(np.nanmedian(v)) if v else None for k, v in err.items()},
                "detect_median_ms": float(np.median(ms)), "detect_p90_ms": float(np.percentile(ms, 90)),
                "detect_mean_ms": float(np.mean(ms)), "observe_mean_ms": float(np.mean(observe_ms)),
                "jaw_angle_corr": _corr(angles)}
         print(f"{name:<34} full {row['full_passes']:3d} win {row['window_passes']:3d} tools {row['tools_per_frame']:.2f}"
-              f" (in view {row['tools_in_view_per_frame']:.2f}) read {row['views_read']:.2f} | jaw {row['jaw_mm']:.2f} wrist {row['wrist_mm']:.2f} mm shaft {row['shaft_deg']:.2f} deg"
+              f" (in view {row['tools_in_view_per_frame']:.2f}) phantoms {phantoms} read {row['views_read']:.2f} | jaw {row['jaw_mm']:.2f} wrist {row['wrist_mm']:.2f} mm shaft {row['shaft_deg']:.2f} deg"
               f" jaw angle r {row['jaw_angle_corr']:.2f}"
               f" | detect {row['detect_median_ms']:.1f} / {row['detect_p90_ms']:.1f} ms (mean {row['detect_mean_ms']:.1f};"
               f" then observe {row['observe_mean_ms']:.1f})",
