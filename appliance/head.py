@@ -179,7 +179,9 @@ def add_peaks(path: Path) -> None:
 
 class HeadModel:
     """The ONNX head model: ``refine(images, detections)`` moves each grasper's wrist and jaw
-    tips in place. Input (N, 3, 96, 96) RGB in [0, 1]; output (N, 3, 2) crop px."""
+    tips in place. Input (N, 3, 96, 96) RGB in [0, 1]; output (N, 3, 2) crop px and, where the
+    model has it (``add_peaks``), its heatmaps' peaks (N, 3), whose mean ``refine`` gives each
+    grasper as ``head_peak``."""
 
     def __init__(self, path: str | Path, providers: list[str] | None = None, threads: int = 0):
         self.path = Path(path)
