@@ -334,3 +334,41 @@ def test_ports_that_no_tool_goes_through_warn(tmp_path, capsys):
                            frames=10))["calibration.ports"]
     assert bad.status == WARN and bad.detail.startswith(f"0 of {bad.data['tool_poses']} tool poses through a listed port")
     assert "[reconstruct] ports" in bad.fix
+
+
+def _head_config(tmp_path, head: Path) -> Path:
+    models = Path(__file__).resolve().parents[1] / "models"
+    return write_config(tmp_path, detector=f'type = "onnx"\nmodel = "{models / "easyvis-pose.onnx"}"\n'
+                        f'head_model = "{head}"\nfull_every = 8\nstaggered = true\npose_every = 0')
+
+
+def test_the_shipped_head_model_is_named_with_its_crops_and_peaks(tmp_path, capsys):
+    head = Path(__file__).resolve().parents[1] / "models" / "easyvis-head.onnx"
+    if not head.is_file():
+        pytest.skip(f"no shipped head model at {head}")
+    _, checks = run_json(_head_config(tmp_path, head), capsys)
+    c = checks["model.head"]
+    assert c["status"] == "pass", c
+    assert c["detail"] == ("easyvis-head.onnx: crops scaled to a 34 px jaw reach; "
+                           "a lost head stops being followed")
+    assert c["data"]["peaks"] is True and c["data"]["follows"] is True
+
+
+def test_a_head_model_without_peaks_that_follows_alone_warns(tmp_path, capsys):
+    onnx = pytest.importorskip("onnx", reason="the training extra (onnx) edits ONNX graphs")
+    from appliance.head import PEAKS
+
+    head = Path(__file__).resolve().parents[1] / "models" / "easyvis-head.onnx"
+    if not head.is_file():
+        pytest.skip(f"no shipped head model at {head}")
+    m = onnx.load(str(head))
+    m.graph.node.remove(next(n for n in m.graph.node if PEAKS in n.output))
+    m.graph.output.remove(next(o for o in m.graph.output if o.name == PEAKS))
+    old = tmp_path / "old-head.onnx"
+    onnx.save(m, str(old))
+    _, checks = run_json(_head_config(tmp_path, old), capsys)
+    c = checks["model.head"]
+    assert c["status"] == "warn", c
+    assert c["detail"] == ("old-head.onnx: crops scaled to a 34 px jaw reach; no peaks output, so a tool "
+                           "withdrawn between full passes leaves phantom poses for up to 8 frame sets")
+    assert c["fix"].startswith("retrain it with `appliance train-head`")

@@ -47,13 +47,33 @@ def _model(cfg: ApplianceConfig, clip, cap: Capture | None):
                           f"CPUExecutionProvider first in detector.providers", data)
         else:
             model = Check("model", PASS, detail, data=data)
-        return [model, _speed(cfg, stage, cap)], stage, ""
+        return [model, *_head(cfg, det), _speed(cfg, stage, cap)], stage, ""
     fail = Check("model", FAIL, why, "set detector.model to an exported YOLOv8-Pose ONNX "
                  "(`appliance train --export FILE`)")
     if fake:
         return ([fail, Check("model.speed", SKIP, "no model")], OracleStage(clip),
                 "oracle: the simulator's ground truth, as the model did not load")
     return [fail, Check("model.speed", SKIP, "no model")], None, "the model did not load"
+
+
+def _head(cfg: ApplianceConfig, det) -> list[Check]:
+    """The head model's crops, and whether it can say that a followed head has gone (its peaks
+    output): without it, between full passes, a withdrawn tool leaves phantom poses where it was
+    (models/README.md, "Following a withdrawn tool"). No line without a head model."""
+    if det.head is None:
+        return []
+    g, name = det.head.geometry, det.head.path.name
+    crops = "native-resolution crops" if g.jaw_px is None else f"crops scaled to a {g.jaw_px:g} px jaw reach"
+    follows = cfg.detector.full_every > 1 and cfg.detector.pose_every != 1
+    data = {"path": str(det.head.path), "peaks": det.head.has_peaks, "follows": follows}
+    if det.head.has_peaks or not follows:
+        why = ("a lost head stops being followed" if det.head.has_peaks
+               else "no peaks output; it follows no tool alone here (detector.pose_every = 1)")
+        return [Check("model.head", PASS, f"{name}: {crops}; {why}", data=data)]
+    return [Check("model.head", WARN, f"{name}: {crops}; no peaks output, so a tool withdrawn between full "
+                  f"passes leaves phantom poses for up to {cfg.detector.full_every} frame sets",
+                  "retrain it with `appliance train-head` (it adds the peaks output), or use the shipped "
+                  "models/easyvis-head.onnx", data)]
 
 
 def _speed(cfg: ApplianceConfig, stage, cap: Capture | None) -> Check:
