@@ -38,7 +38,7 @@ def cmd_snapshot(args) -> int:
     from .sim.motion import motion
 
     cfg = _config(args)
-    out = report_file.prepare(args.out)
+    out = report_file.prepare(args.out, "contact sheet", "snapshot.png")
     if out.suffix.lower() not in (".png", ".jpg", ".jpeg"):
         raise ApplianceError(f"--out {out}: name a .png or .jpg file for the contact sheet")
     rig = build_rig(cfg)

@@ -104,11 +104,12 @@ def cut(image: np.ndarray, M: np.ndarray, size: int = CROP) -> np.ndarray:
 def head_axis(kp: np.ndarray, conf: np.ndarray, threshold: float) -> np.ndarray | None:
     """The image's shaft direction (2,) at a detection (keypoints (4, 2) jaw A, jaw B, wrist,
     shaft point): shaft point -> wrist, else wrist -> jaws' midpoint; None if neither is known."""
-    if conf[2] < threshold:
+    if conf[WRIST_SLOT] < threshold:
         return None
-    jaws = (kp[0] + kp[1]) / 2 - kp[2] if (conf[:2] >= threshold).all() else None
-    if conf[3] >= threshold:
-        d = kp[2] - kp[3]
+    jaws = ((kp[JAW_A_SLOT] + kp[JAW_B_SLOT]) / 2 - kp[WRIST_SLOT]
+            if conf[JAW_A_SLOT] >= threshold and conf[JAW_B_SLOT] >= threshold else None)
+    if conf[SHAFT_SLOT] >= threshold:
+        d = kp[WRIST_SLOT] - kp[SHAFT_SLOT]
         # a shaft point on the jaws' side of the wrist is a wrong one: the crop would turn the
         # head away (S4, stage-6 pose model: 1 of 144 graspers)
         if jaws is not None and float(d @ jaws) < 0:
@@ -234,7 +235,8 @@ class HeadModel:
                 if a is None:
                     continue
                 g = self.geometry
-                M = crop_transform(kp[2], a, g.scale(kp, conf, threshold, np.asarray(d.box, float)), ahead=g.ahead_px)
+                M = crop_transform(kp[WRIST_SLOT], a, g.scale(kp, conf, threshold, np.asarray(d.box, float)),
+                                   ahead=g.ahead_px)
                 jobs.append((v, i, d, M))
                 crops.append(cut(im, M))
         if not jobs:
@@ -243,7 +245,7 @@ class HeadModel:
         for (v, i, d, M), qi, peak in zip(jobs, q, peaks):
             p = to_image(M, qi)
             kp = np.array(d.keypoints, float)
-            kp[[0, 1, 2]] = p[[JAW_A, JAW_B, WRIST]]
+            kp[[JAW_A_SLOT, JAW_B_SLOT, WRIST_SLOT]] = p[[JAW_A, JAW_B, WRIST]]
             kp.setflags(write=False)
             peak = {"head_peak": float(peak)} if hasattr(d, "head_peak") else {}
             detections[v][i] = dataclasses.replace(d, keypoints=kp, **peak)

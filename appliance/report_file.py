@@ -10,13 +10,14 @@ from pathlib import Path
 from .errors import ApplianceError
 
 
-def prepare(path: str | Path | None) -> Path | None:
-    """Make ``path``'s folder and check the file can be written; None passes through."""
+def prepare(path: str | Path | None, what: str = "report", example: str = "report.json") -> Path | None:
+    """Make ``path``'s folder and check the file can be written; None passes through. ``what``
+    the file is, and an ``example`` name, for the errors."""
     if not path:
         return None
     p = Path(path)
     if p.is_dir():
-        raise ApplianceError(f"--out {p}: is a folder; name a file, e.g. {p / 'report.json'}")
+        raise ApplianceError(f"--out {p}: is a folder; name a file, e.g. {p / example}")
     try:
         p.parent.mkdir(parents=True, exist_ok=True)
         existed = p.exists()
@@ -25,7 +26,7 @@ def prepare(path: str | Path | None) -> Path | None:
         if not existed:
             p.unlink()
     except OSError as exc:
-        raise ApplianceError(f"--out {p}: cannot write the report there ({exc.strerror}); "
+        raise ApplianceError(f"--out {p}: cannot write the {what} there ({exc.strerror}); "
                              "name a file in a writable folder") from None
     return p
 

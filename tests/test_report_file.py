@@ -49,3 +49,10 @@ def test_snapshot_writes_the_contact_sheet_and_refuses_a_name_it_cannot(tmp_path
     assert sheet.shape == (120, 800, 3) and sheet.std() > 5        # 5 views of 640x480 side by side
     assert main(["snapshot", "--out", str(tmp_path / "box.txt")]) == 2
     assert capsys.readouterr().err == f"appliance: error: --out {tmp_path / 'box.txt'}: name a .png or .jpg file for the contact sheet\n"
+    f = tmp_path / "plain.txt"
+    f.write_text("x")
+    assert main(["snapshot", "--out", str(f / "box.png")]) == 2
+    assert capsys.readouterr().err.startswith(f"appliance: error: --out {f}/box.png: cannot write the contact sheet there")
+    assert main(["snapshot", "--out", str(tmp_path)]) == 2
+    assert capsys.readouterr().err == (f"appliance: error: --out {tmp_path}: is a folder; name a file, "
+                                       f"e.g. {tmp_path / 'snapshot.png'}\n")
