@@ -196,12 +196,17 @@ def build_detector(cfg: ApplianceConfig, clip: Clip | None = None, rig: Rig | No
 
     det = Detector.from_config(cfg.detector, cfg.resolve, frame_hw=_frame_hw(cfg))
     if cfg.detector.full_every > 1:
-        from .guided import GuidedStage
-
-        return GuidedStage(det, rig or build_rig(cfg), cfg.detector.full_every, cfg.reconstruct.min_views,
-                           staggered=cfg.detector.staggered, max_windows=cfg.detector.max_windows,
-                           pose_every=cfg.detector.pose_every, defer_full=cfg.detector.defer_full)
+        return guided_stage(cfg, det, rig or build_rig(cfg))
     return ModelStage(det)
+
+
+def guided_stage(cfg: ApplianceConfig, det, rig: Rig):
+    """The tracker-guided detect stage over ``det`` as the config sets it (detector.full_every > 1)."""
+    from .guided import GuidedStage
+
+    return GuidedStage(det, rig, cfg.detector.full_every, cfg.reconstruct.min_views,
+                       staggered=cfg.detector.staggered, max_windows=cfg.detector.max_windows,
+                       pose_every=cfg.detector.pose_every, defer_full=cfg.detector.defer_full)
 
 
 def _frame_hw(cfg: ApplianceConfig) -> tuple[int, int]:

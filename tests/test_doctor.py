@@ -372,3 +372,19 @@ def test_a_head_model_without_peaks_that_follows_alone_warns(tmp_path, capsys):
     assert c["detail"] == ("old-head.onnx: crops scaled to a 34 px jaw reach; no peaks output, so a tool "
                            "withdrawn between full passes leaves phantom poses for up to 8 frame sets")
     assert c["fix"].startswith("retrain it with `appliance train-head`")
+
+
+def test_a_guided_detector_is_timed_as_the_daemon_runs_it(tmp_path, capsys):
+    """With whole frames only every so often (detector.full_every > 1), model.speed times the
+    guided stage over the capture's consecutive frame sets, tracked, not a whole pass of every
+    view (which the daemon runs only when it has lost the tools)."""
+    models = Path(__file__).resolve().parents[1] / "models"
+    if not (models / "easyvis-head.onnx").is_file():
+        pytest.skip("no shipped models")
+    _, checks = run_json(_head_config(tmp_path, models / "easyvis-head.onnx"), capsys)
+    c = checks["model.speed"]
+    n = 2 * int(FRAMES) - 2                      # forwards, backwards, less the first
+    assert c["data"]["frame_sets"] == n, c
+    assert 1 <= c["data"]["full_passes"] < n and c["data"]["window_passes"] >= n // 2, c
+    assert f"({n} frame sets as the daemon runs them: each view's whole frame once in 8" in c["detail"]
+    assert "a whole pass of 5 views" in c["detail"] and c["data"]["whole_pass_ms"] > 0

@@ -78,7 +78,7 @@ def diagnose(cfg: ApplianceConfig, frames: int = 30, source=None, clip=None) -> 
     except Exception as exc:  # noqa: BLE001
         cal, rig = [_crashed("calibration", exc)], None
     try:
-        model, stage, note = _model(cfg, clip, cap)
+        model, stage, note = _model(cfg, clip, cap, rig)
     except Exception as exc:  # noqa: BLE001
         model, stage, note = [_crashed("model", exc)], None, "the model check failed"
     detections = SampleDetections(stage, cap)

@@ -13,8 +13,8 @@ import numpy as np
 
 from ..config import ApplianceConfig
 from ..errors import ApplianceError
-from .checks import (BLACK, BPE_SETS, FAIL, PASS, RATE_FAIL, RATE_WARN, SATURATED, SKIP, WARN, Capture,
-                     Check)
+from .checks import (BLACK, BPE_SETS, FAIL, PASS, RATE_FAIL, RATE_WARN, RUN_SETS, SATURATED, SKIP, WARN,
+                     Capture, Check)
 
 
 def _cameras(cfg: ApplianceConfig, source, clip, frames: int):
@@ -160,6 +160,8 @@ def _capture(source, frames: int) -> Capture:
                 continue
             if len(cap.stamps) % every == 0 and len(cap.samples) < BPE_SETS:
                 cap.samples.append(fs)
+            if len(cap.run) < RUN_SETS:
+                cap.run.append(fs)
             cap.stamps.append([None if f is None else f.capture_ns for f in fs.frames])
             cap.skews.append(fs.skew_ns)
     except SourceError as exc:

@@ -15,6 +15,7 @@ DISK_WARN_BYTES, DISK_FAIL_BYTES = 5e9, 1e9
 DISPLAY_WAIT_S = 1.0                    # for a display's liveliness token to arrive
 BPE_SETS = 5                            # frame sets the detector and reconstruction run on
 SPEED_RUNS = 3
+RUN_SETS = 16                           # consecutive frame sets kept to time the detect stage as the daemon runs it
 
 
 @dataclass
@@ -44,6 +45,7 @@ class Capture:
     stamps: list[list[int | None]] = field(default_factory=list)
     skews: list[tuple[int, ...]] = field(default_factory=list)
     samples: list = field(default_factory=list)    # a few whole FrameSets, images included
+    run: list = field(default_factory=list)        # the first RUN_SETS FrameSets, in order
     empty: int = 0                  # reads that gave no frame at all
     waited_s: float = 0.0
     error: str = ""

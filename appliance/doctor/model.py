@@ -11,7 +11,7 @@ from ..config import ApplianceConfig
 from .checks import FAIL, PASS, SKIP, SPEED_RUNS, WARN, Capture, Check
 
 
-def _model(cfg: ApplianceConfig, clip, cap: Capture | None):
+def _model(cfg: ApplianceConfig, clip, cap: Capture | None, rig=None):
     """(checks, detection stage or None, why there is none / which stage it is)."""
     from ..runtime import ModelStage, OracleStage
 
@@ -47,7 +47,7 @@ def _model(cfg: ApplianceConfig, clip, cap: Capture | None):
                           f"CPUExecutionProvider first in detector.providers", data)
         else:
             model = Check("model", PASS, detail, data=data)
-        return [model, *_head(cfg, det), _speed(cfg, stage, cap)], stage, ""
+        return [model, *_head(cfg, det), _speed(cfg, stage, cap, rig)], stage, ""
     fail = Check("model", FAIL, why, "set detector.model to an exported YOLOv8-Pose ONNX "
                  "(`appliance train --export FILE`)")
     if fake:
@@ -76,7 +76,11 @@ def _head(cfg: ApplianceConfig, det) -> list[Check]:
                   "models/easyvis-head.onnx", data)]
 
 
-def _speed(cfg: ApplianceConfig, stage, cap: Capture | None) -> Check:
+def _speed(cfg: ApplianceConfig, stage, cap: Capture | None, rig=None) -> Check:
+    """Does detection keep up with pipeline.budget_ms? With detector.full_every > 1 the daemon
+    runs the whole frame of each view only every so often and follows the tools between (guided.py),
+    so a whole pass of every view, which it needs only when it has lost track, is its worst case,
+    not its cost: the guided stage is timed over the capture's consecutive frame sets, tracked."""
     from drivers.sync import make_frameset
     from drivers.source import Frame
 
@@ -93,12 +97,48 @@ def _speed(cfg: ApplianceConfig, stage, cap: Capture | None) -> Check:
         t0 = time.perf_counter()
         stage.detect_frameset(fs)
         times.append((time.perf_counter() - t0) * 1e3)
-    ms, budget = float(np.median(times)), cfg.pipeline.budget_ms
+    whole, budget = float(np.median(times)), cfg.pipeline.budget_ms
     views = sum(f is not None for f in fs.frames)
-    data = {"detect_ms": round(ms, 2), "budget_ms": budget}
-    detail = f"detect {ms:.0f} ms for {views} views (pipeline.budget_ms {budget:g} a frame set)"
+    data = {"detect_ms": round(whole, 2), "whole_pass_ms": round(whole, 2), "budget_ms": budget}
+    ms, detail = whole, f"detect {whole:.0f} ms for {views} views"
+    guided = (cfg.detector.full_every > 1 and rig is not None and cap is not None and len(cap.run) >= 4
+              and hasattr(stage, "detector"))
+    if guided:
+        fps = min((c.fps for c in cap.cameras), default=0.0) or 30.0
+        mean, p90, g = _guided_ms(cfg, stage.detector, rig, cap.run, fps)
+        ms, n = mean, g.full_passes + g.window_passes + g.search_passes - 1
+        data.update(detect_ms=round(mean, 2), detect_p90_ms=round(p90, 2), frame_sets=n,
+                    full_passes=g.full_passes, window_passes=g.window_passes)
+        detail = (f"detect {mean:.0f} ms a frame set on average, p90 {p90:.0f} ms ({n} frame sets as the daemon "
+                  f"runs them: each view's whole frame once in {cfg.detector.full_every}, the tools followed "
+                  f"between); a whole pass of {views} views {whole:.0f} ms")
+    detail += f" (pipeline.budget_ms {budget:g} a frame set)"
     if ms <= budget:
         return Check("model.speed", PASS, detail, data=data)
     return Check("model.speed", WARN if ms <= 2 * budget else FAIL, detail,
                  "use a GPU provider or a smaller model (appliance train --scale t --imgsz 320), "
                  "or raise pipeline.budget_ms", data)
+
+
+def _guided_ms(cfg: ApplianceConfig, det, rig, run: list, fps: float) -> tuple[float, float, object]:
+    """Mean and p90 ms of the guided stage's detect_frameset and observe (the deferred whole frames)
+    a frame set, over ``run`` forwards then backwards (no jump for the tracker), after the first;
+    and the stage, with its pass counts."""
+    from ..reconstruct import Reconstructor
+    from ..runtime import guided_stage
+    from ..track import Tracker
+
+    g = guided_stage(cfg, det, rig)
+    rec, tracker = Reconstructor.from_config(rig, cfg), Tracker.from_config(cfg)
+    order = list(range(len(run))) + list(range(len(run) - 2, -1, -1))
+    times = []
+    for i, k in enumerate(order):
+        t0 = time.perf_counter()
+        dets = g.detect_frameset(run[k])
+        t1 = time.perf_counter()
+        r = tracker.update(rec(dets, tracker.priors()), i / fps)
+        t2 = time.perf_counter()
+        g.observe(r)
+        if i:
+            times.append((t1 - t0 + time.perf_counter() - t2) * 1e3)
+    return float(np.mean(times)), float(np.percentile(times, 90)), g
