@@ -101,12 +101,11 @@ def _speed(cfg: ApplianceConfig, stage, cap: Capture | None, rig=None) -> Check:
     views = sum(f is not None for f in fs.frames)
     data = {"detect_ms": round(whole, 2), "whole_pass_ms": round(whole, 2), "budget_ms": budget}
     ms, detail = whole, f"detect {whole:.0f} ms for {views} views"
-    guided = (cfg.detector.full_every > 1 and rig is not None and cap is not None and len(cap.run) >= 4
-              and hasattr(stage, "detector"))
-    if guided:
+    if cfg.detector.full_every > 1 and rig is not None and cap is not None and len(cap.run) >= 4:
         fps = min((c.fps for c in cap.cameras), default=0.0) or 30.0
-        mean, p90, g = _guided_ms(cfg, stage.detector, rig, cap.run, fps)
-        ms, n = mean, g.full_passes + g.window_passes + g.search_passes - 1
+        times, g = _guided_ms(cfg, stage.detector, rig, cap.run, fps)
+        mean, p90, n = float(np.mean(times)), float(np.percentile(times, 90)), len(times)
+        ms = mean
         data.update(detect_ms=round(mean, 2), detect_p90_ms=round(p90, 2), frame_sets=n,
                     full_passes=g.full_passes, window_passes=g.window_passes)
         detail = (f"detect {mean:.0f} ms a frame set on average, p90 {p90:.0f} ms ({n} frame sets as the daemon "
@@ -120,9 +119,9 @@ def _speed(cfg: ApplianceConfig, stage, cap: Capture | None, rig=None) -> Check:
                  "or raise pipeline.budget_ms", data)
 
 
-def _guided_ms(cfg: ApplianceConfig, det, rig, run: list, fps: float) -> tuple[float, float, object]:
-    """Mean and p90 ms of the guided stage's detect_frameset and observe (the deferred whole frames)
-    a frame set, over ``run`` forwards then backwards (no jump for the tracker), after the first;
+def _guided_ms(cfg: ApplianceConfig, det, rig, run: list, fps: float) -> tuple[list[float], object]:
+    """The ms of the guided stage's detect_frameset and observe (the deferred whole frames) per
+    frame set, over ``run`` forwards then backwards (no jump for the tracker), after the first;
     and the stage, with its pass counts."""
     from ..reconstruct import Reconstructor
     from ..runtime import guided_stage
@@ -141,4 +140,4 @@ def _guided_ms(cfg: ApplianceConfig, det, rig, run: list, fps: float) -> tuple[f
         g.observe(r)
         if i:
             times.append((t1 - t0 + time.perf_counter() - t2) * 1e3)
-    return float(np.mean(times)), float(np.percentile(times, 90)), g
+    return times, g
