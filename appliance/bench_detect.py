@@ -306,13 +306,11 @@ def cmd_bench_detector(args) -> int:
 
 def register(sub) -> None:
     """Add ``bench detector`` to the top-level subparsers ``sub``."""
-    from .cli import subcommand_group
+    from .cli import subcommand_group, with_model_and_data
 
     bn = subcommand_group(sub, "bench", "measure the speed of parts of the appliance")
     p = bn.add_parser("detector", help="5-view frame sets -> detections: median and p99, ours vs Ultralytics")
-    p.add_argument("--config", "-c", help="appliance config TOML (default config/box-5cam.toml)")
-    p.add_argument("--data", default="runs/dataset")
-    p.add_argument("--model", default="", help="ONNX model (default: detector.model from the config)")
+    with_model_and_data(p)
     p.add_argument("--sets", type=int, default=300)
     p.add_argument("--views", type=int, default=5)
     p.add_argument("--threads", type=int, default=0, help="intra-op threads (default: detector.threads)")

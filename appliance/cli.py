@@ -133,6 +133,21 @@ def subcommand_group(sub, name: str, help_: str):
     return parser.add_subparsers(dest=f"{name}_command", required=True, metavar="ACTION")
 
 
+def with_config(p):
+    """``--config``/``-c`` on parser ``p`` (returned)."""
+    p.add_argument("--config", "-c", help="appliance config TOML (default config/box-5cam.toml)")
+    return p
+
+
+def with_model_and_data(p):
+    """``--config``, ``--data`` (an ``appliance dataset synth`` folder) and ``--model`` on ``p``
+    (returned): the detector commands' common arguments."""
+    with_config(p)
+    p.add_argument("--data", default="runs/dataset")
+    p.add_argument("--model", default="", help="ONNX model (default: detector.model from the config)")
+    return p
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="appliance", description="EasyVis real-time 3D visualization appliance")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -140,10 +155,6 @@ def build_parser() -> argparse.ArgumentParser:
     def add(name, func, help_):
         sp = sub.add_parser(name, help=help_, description=help_)
         sp.set_defaults(func=func)
-        return sp
-
-    def with_config(sp):
-        sp.add_argument("--config", "-c", help="appliance config TOML (default config/box-5cam.toml)")
         return sp
 
     c = add("config", None, "check configuration files")

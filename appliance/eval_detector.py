@@ -60,13 +60,11 @@ def _plain(o):
 
 def register(sub) -> None:
     """Add ``eval detector`` to the top-level subparsers ``sub``."""
-    from .cli import subcommand_group
+    from .cli import subcommand_group, with_model_and_data
 
     ev = subcommand_group(sub, "eval", "evaluate parts of the appliance")
     p = ev.add_parser("detector", help="box and pose P, R, mAP on the validation variants S1-S4 (Table II)")
-    p.add_argument("--config", "-c", help="appliance config TOML (default config/box-5cam.toml)")
-    p.add_argument("--data", default="runs/dataset")
-    p.add_argument("--model", default="", help="ONNX model (default: detector.model from the config)")
+    with_model_and_data(p)
     p.add_argument("--out", default="eval.json")
     p.add_argument("--variants", nargs="+", default=list(VARIANTS))
     p.add_argument("--limit", type=int, default=None, help="at most this many images per variant")

@@ -251,9 +251,11 @@ def cmd_record(args) -> int:
 
 
 def register(sub) -> None:
+    from .cli import with_config
+
     help_ = "record the configured cameras to a session folder (videos, timestamps, config, calibration)"
     p = sub.add_parser("record", help=help_, description=help_)
-    p.add_argument("--config", "-c", help="appliance config TOML (default config/box-5cam.toml)")
+    with_config(p)
     p.add_argument("--out", required=True, help="session folder to create")
     p.add_argument("--duration", type=float, default=None, help="seconds of capture to record")
     p.add_argument("--frames", type=int, default=None, help="stop after this many frame sets")

@@ -126,10 +126,12 @@ def cmd_doctor(args) -> int:
 
 
 def register(sub) -> None:
+    from ..cli import with_config
+
     help_ = ("check cameras, calibration, model, EGL, Zenoh and disk; a table with a fix per line "
              "(exit 0 all pass, 1 warnings, 2 failures)")
     p = sub.add_parser("doctor", help=help_, description=help_)
-    p.add_argument("--config", "-c", help="appliance config TOML (default config/box-5cam.toml)")
+    with_config(p)
     p.add_argument("--json", action="store_true", help="print the checks as a JSON list")
     p.add_argument("--frames", type=int, default=30, help="frame sets to read from the cameras (default 30)")
     p.set_defaults(func=cmd_doctor)
