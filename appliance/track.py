@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from .reconstruct import BeanEstimate, Reconstruction, ToolEstimate
+from .reconstruct import WRIST, BeanEstimate, Reconstruction, ToolEstimate
 
 
 class OneEuro:
@@ -57,8 +57,12 @@ class _Track:
 
 class Tracker:
     def __init__(self, smoothing: bool = True, min_cutoff_hz: float = 10.0, beta: float = 1.0,
-                 hold_ms: float = 300.0, tool_gate_mm: float = 40.0, bean_gate_mm: float = 12.0):
+                 hold_ms: float = 300.0, tool_gate_mm: float = 40.0, bean_gate_mm: float = 12.0,
+                 birth_views: int = 3):
         self.smoothing = smoothing
+        # a tool no track claims starts one only with its wrist in this many views: two rays
+        # always nearly meet, so a two-view wrist cannot be checked (reconstruct.birth_views)
+        self.birth_views = int(birth_views)
         self.params = (min_cutoff_hz, beta)
         self.hold_s = hold_ms / 1000
         self.gates = (tool_gate_mm, bean_gate_mm)
@@ -70,7 +74,8 @@ class Tracker:
     def from_config(cls, cfg) -> Tracker:
         """From an ApplianceConfig's reconstruct section (smoothing, One-Euro, hold)."""
         r = cfg.reconstruct
-        return cls(r.smoothing, r.one_euro_min_cutoff_hz, r.one_euro_beta, r.hold_ms)
+        return cls(r.smoothing, r.one_euro_min_cutoff_hz, r.one_euro_beta, r.hold_ms,
+                   birth_views=r.birth_views)
 
     def _match(self, tracks, points, gate):
         """Greedy nearest assignment of points (N, 3) to tracks; -1 = new."""
@@ -119,6 +124,8 @@ class Tracker:
         assign = self._match(tracks, pts, self.gates[kind])
         out, used = [], set()
         for est, j in zip(estimates, assign):
+            if j == -1 and kind == 0 and est.used[WRIST].sum() < self.birth_views:
+                continue
             if j == -1:
                 tr = _Track(self._next[kind], est, t_s, OneEuro(*self.params),
                             OneEuro(*self.params) if kind == 0 else None)

@@ -174,7 +174,9 @@ def test_a_second_box_on_one_tool_is_not_a_second_tool(sim5, frames):
 def test_two_handed_clip_two_tracks_that_keep_their_ids(gl_ctx):
     """The two-handed task (sim.graspers = 2) seen by both arrays: with 1 px noise every frame
     set where both graspers are in two views or more gives two tools at their wrists, and each
-    keeps its track id from frame set to frame set (association by geometry, not list order)."""
+    keeps its track id from frame set to frame set (association by geometry, not list order).
+    A grasper's track starts once its wrist is in three views (Tracker.birth_views); before
+    that it is not published."""
     from appliance.sim import Renderer, Simulator
     from appliance.sim.motion import TwoHanded
     from appliance.sim.rigs import sim_rig
@@ -183,13 +185,15 @@ def test_two_handed_clip_two_tracks_that_keep_their_ids(gl_ctx):
     rig = sim_rig(["left", "right"])
     sim = Simulator(rig, Renderer(640, 480, ctx=gl_ctx))
     task, rec, tracker = TwoHanded(seed=3), Reconstructor(rig, reject_threshold_px=10.0), Tracker()
-    ids, both = {0: set(), 1: set()}, 0
+    ids, both, born = {0: set(), 1: set()}, 0, np.zeros(2, bool)
     for i, t in enumerate(np.arange(3.0, 4.6, 1 / 15)):
         fs = sim.render(task.scene(t))
         truth = fs.truth.keypoints_3d                   # (2, 4, 3): right port's grasper first
         raw = rec(OracleDetector(noise_px=1.0, seed=i).detect_truth(fs.truth), tracker.priors())
         r = tracker.update(raw, t)
-        if ((fs.truth.visibility[:, :, 2] == 2).sum(axis=0) < 2).any():
+        wrist_views = (fs.truth.visibility[:, :, 2] == 2).sum(axis=0)
+        born |= wrist_views >= 3
+        if (wrist_views < 2).any() or not born.all():
             continue
         both += 1
         assert len(raw.tools) == len(r.tools) == 2, t
@@ -233,3 +237,24 @@ def test_a_tool_whose_shaft_few_views_saw_takes_its_tracks_port(sim5, frames):
                 for d in ds] for ds in dets]
         assert np.isnan(ported(bad).tools[0].port_mm).all()
         assert np.array_equal(ported(bad, near).tools[0].port_mm, np.array(PORTS["right"]))
+
+
+def test_a_tool_seen_in_two_views_starts_no_track_but_a_tracked_one_goes_on_with_two(sim5, frames):
+    """Tracker.birth_views: a grasper no track claims is published only with its wrist in three
+    views or more (two rays always nearly meet, so two views cannot check a wrist); once tracked
+    it is published from two. birth_views=0 publishes the two-view tool at once."""
+    from appliance.track import Tracker
+
+    fs = next(f for f in frames if (f.truth.visibility[:, 0, 2] == 2).sum() >= 3)
+    dets = OracleDetector(noise_px=0.5, seed=4).detect_truth(fs.truth)
+    seen = [v for v, ds in enumerate(dets) if any(d.cls == 0 for d in ds)]
+    two = [ds if v in seen[:2] else [d for d in ds if d.cls != 0] for v, ds in enumerate(dets)]
+    rec, tracker = Reconstructor(sim5.rig), Tracker()
+    raw = rec(two)
+    assert len(raw.tools) == 1 and raw.tools[0].used[2].sum() == 2
+    assert tracker.update(raw, 0.0).tools == ()                       # not yet: two views
+    born = tracker.update(rec(dets, tracker.priors()), 1 / 15).tools
+    assert len(born) == 1 and born[0].used[2].sum() >= 3 and born[0].track_id > 0
+    on = tracker.update(rec(two, tracker.priors()), 2 / 15).tools     # tracked: two views do
+    assert [t.track_id for t in on] == [born[0].track_id] and not on[0].held
+    assert len(Tracker(birth_views=0).update(raw, 0.0).tools) == 1

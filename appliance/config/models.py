@@ -92,6 +92,12 @@ class Reconstruct(Strict):
     one_euro_min_cutoff_hz: float = Field(10.0, gt=0)
     one_euro_beta: float = Field(1.0, ge=0)
     hold_ms: float = Field(300.0, ge=0)
+    # A tool that no track claims is published (and followed) only once its wrist is in this many
+    # views; a track goes on with two. bench/detect_modes.py --frames 300, shipped mode, phantoms
+    # (live poses > 15 mm from every true wrist) and wrist median, 3 against 0 (no rule): 5 views
+    # 1, 0.56 mm against 6, 0.59 mm; two tools 0, 0.41 against 2, 0.42; 10 views 3, 0.32 against
+    # 3, 0.33; two tools 7, 0.32 against 10, 0.33. Set to 2 or 0 where a tool is rarely in three.
+    birth_views: int = Field(3, ge=0)
     # The box's trocar ports [x, y, z] in mm, rig frame. A grasper pivots in its port, so the
     # shaft direction is wrist minus port: a ~170 mm baseline instead of eq. 1-2's 30 mm from the
     # wrist to the shaft point. Each tool takes the port nearest in angle to its eq. 1-2 direction,
