@@ -72,7 +72,7 @@ class Tracker:
 
     @classmethod
     def from_config(cls, cfg) -> Tracker:
-        """From an ApplianceConfig's reconstruct section (smoothing, One-Euro, hold)."""
+        """From an ApplianceConfig's reconstruct section (smoothing, One-Euro, hold, birth views)."""
         r = cfg.reconstruct
         return cls(r.smoothing, r.one_euro_min_cutoff_hz, r.one_euro_beta, r.hold_ms,
                    birth_views=r.birth_views)
