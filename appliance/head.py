@@ -220,8 +220,8 @@ class HeadModel:
 
     def refine(self, images, detections, threshold: float = 0.3) -> int:
         """Replace, in ``detections`` (per view, lists of dataclasses with .keypoints (4, 2)
-        and .kpt_conf (4,), in image px), every grasper (class 0) by one with the head model's
-        wrist and jaw tips. Returns how many were refined."""
+        and .kpt_conf (4,), in image px, and .head_peak), every grasper (class 0) by one with
+        the head model's wrist and jaw tips and peak. Returns how many were refined."""
         jobs, crops = [], []
         for v, dets in enumerate(detections):
             im = images[v] if v < len(images) else None
@@ -247,6 +247,5 @@ class HeadModel:
             kp = np.array(d.keypoints, float)
             kp[[JAW_A_SLOT, JAW_B_SLOT, WRIST_SLOT]] = p[[JAW_A, JAW_B, WRIST]]
             kp.setflags(write=False)
-            peak = {"head_peak": float(peak)} if hasattr(d, "head_peak") else {}
-            detections[v][i] = dataclasses.replace(d, keypoints=kp, **peak)
+            detections[v][i] = dataclasses.replace(d, keypoints=kp, head_peak=float(peak))
         return len(jobs)

@@ -22,6 +22,7 @@ class OracleDetection:
     box: np.ndarray        # (4,) x0 y0 x1 y1 px
     keypoints: np.ndarray  # (4, 2) px
     kpt_conf: np.ndarray   # (4,)
+    head_peak: float = float("nan")  # as detect.Detection: no head model placed these
 
 
 class OracleDetector:
