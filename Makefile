@@ -2,7 +2,7 @@
 PY := .venv/bin/python
 CONFIG ?= config/box-5cam.toml
 
-.PHONY: setup run test test-fast train-env snapshot bench clean model
+.PHONY: setup run test test-fast train-env snapshot bench clean model lock
 
 setup:
 	bash deploy/bootstrap.sh
@@ -27,6 +27,12 @@ bench: setup
 
 clean:
 	rm -rf .venv .venv-train .pytest_cache
+
+# Re-pin requirements.lock to what a fresh .venv resolves now (then run make test).
+lock:
+	rm -rf .venv-lock && python3 -m venv .venv-lock && .venv-lock/bin/pip install -q -e ".[test]"
+	{ sed -n '1,3p' requirements.lock; .venv-lock/bin/pip freeze --exclude-editable | grep -v '^#'; } > requirements.lock.new
+	mv requirements.lock.new requirements.lock && rm -rf .venv-lock
 
 # The shipped models, reproducibly (about 6.7 h on this 2-core machine; see models/README.md).
 # Stages 1-2 trained on whole-tool boxes; stages 3-5 on head boxes plus native-resolution

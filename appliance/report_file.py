@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .errors import ApplianceError
+from appliance.errors import ApplianceError
 
 
 def prepare(path: str | Path | None, what: str = "report", example: str = "report.json") -> Path | None:

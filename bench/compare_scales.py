@@ -19,7 +19,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from appliance.train import train, export  # noqa: E402
+from appliance.lab.train import train, export  # noqa: E402
 
 COLUMNS = {"time": "time", "box": "metrics/mAP50-95(B)", "pose": "metrics/mAP50-95(P)"}
 

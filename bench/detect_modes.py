@@ -28,11 +28,13 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from appliance.config import load_config  # noqa: E402
-from appliance.detect import Detector  # noqa: E402
-from appliance.guided import GuidedStage  # noqa: E402
-from appliance.reconstruct import Reconstructor  # noqa: E402
-from appliance.runtime import ModelStage, build_rig, render_clip  # noqa: E402
-from appliance.track import Tracker  # noqa: E402
+from appliance.detect.model import Detector  # noqa: E402
+from appliance.detect.guided import GuidedStage  # noqa: E402
+from appliance.reconstruct.reconstructor import Reconstructor  # noqa: E402
+from appliance.detect.stage import ModelStage  # noqa: E402
+from appliance.pipeline.build import build_rig  # noqa: E402
+from appliance.sim.clip import render_clip  # noqa: E402
+from appliance.reconstruct.track import Tracker  # noqa: E402
 
 # (name, full_every (negative: staggered), window, refine, input[, max_windows[, pose_every]])
 MODES = [
@@ -139,9 +141,10 @@ def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
                     err[key].append(e)
                 g = np.argmin([np.nanmean(np.linalg.norm(k - t.keypoints_mm, axis=1)) for k in truth.keypoints_3d])
                 angles.append((t.jaw_angle_deg, truth.opening_deg[g]))
-        row = {"mode": name, "full_passes": getattr(stage, "full_passes", frames),
-               "window_passes": getattr(stage, "window_passes", 0),
-               "views_read": 1 - getattr(stage, "views_skipped", 0) / (frames * len(rig)), "tools_per_frame": float(np.mean(tools)),
+        passes = stage.counters()
+        row = {"mode": name, "full_passes": passes.get("full", frames),
+               "window_passes": passes.get("windows", 0),
+               "views_read": 1 - passes.get("views_skipped", 0) / (frames * len(rig)), "tools_per_frame": float(np.mean(tools)),
                "tools_in_view_per_frame": float(np.mean(in_view)), "phantoms": int(phantoms),
                **{k: float(np.nanmedian(v)) if v else None for k, v in err.items()},
                "detect_median_ms": float(np.median(ms)), "detect_p90_ms": float(np.percentile(ms, 90)),

@@ -39,15 +39,16 @@ if [[ ! -x "$VENV/bin/python" ]]; then
   echo "bootstrap: creating $VENV"
   "$PY" -m venv "$VENV"
 fi
-stamp="$VENV/.installed-$(sha256sum pyproject.toml | cut -c1-16)-$TRAIN"
+stamp="$VENV/.installed-$(cat pyproject.toml requirements.lock | sha256sum | cut -c1-16)-$TRAIN"
 if [[ ! -e "$stamp" ]]; then
   "$VENV/bin/pip" install -q --upgrade pip
   if ((TRAIN)); then
     # torch first and pinned: an unpinned torch makes pip pull a several-GB CUDA stack.
     "$VENV/bin/pip" install -q "torch==2.14.1" "torchvision==0.29.1"
-    "$VENV/bin/pip" install -q -e ".[test,train]"
+    # the training extra is not in the lock (torch is pinned above, Ultralytics by pyproject)
+    "$VENV/bin/pip" install -q -c requirements.lock -e ".[test,train]"
   else
-    "$VENV/bin/pip" install -q -e ".[test]"
+    "$VENV/bin/pip" install -q -c requirements.lock -e ".[test]"
   fi
   rm -f "$VENV"/.installed-*; touch "$stamp"
 fi

@@ -16,7 +16,7 @@ def caliscope_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def gl_ctx():
-    from appliance.gl import create_context
+    from appliance.render.gl import create_context
 
     return create_context()
 

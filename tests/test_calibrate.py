@@ -1,4 +1,4 @@
-"""appliance.calibrate on synthetic board views: the simulator's trocar array is
+"""appliance.tools.calibrate on synthetic board views: the simulator's trocar array is
 recovered from rendered ChArUco views; bad input gets a message naming the camera."""
 from __future__ import annotations
 
@@ -11,13 +11,13 @@ import cv2
 import numpy as np
 import pytest
 
-from appliance.calibrate import BoardDetector, calibrate, collect, load_board, open_source
-from appliance.calibrate.cli import register
-from appliance.calibrate.extrinsics import FLOOR_FROM_BOARD
-from appliance.calibrate.observations import check
+from appliance.tools.calibrate import BoardDetector, calibrate, collect, load_board, open_source
+from appliance.cli.calibrate import register
+from appliance.tools.calibrate.extrinsics import FLOOR_FROM_BOARD
+from appliance.tools.calibrate.observations import check
 from appliance.config.board import Board
 from appliance.errors import CalibrationError, ConfigError
-from appliance.rig import load_rig
+from appliance.geometry.rig import load_rig
 
 DPI = 254.0                 # 10 px per mm in the printed image we warp from
 MARGIN_MM = 5.0
@@ -239,7 +239,7 @@ def test_calibrate_command_on_a_recorded_session(tmp_path, rig5):
     from drivers.source import CameraInfo, Frame
     from drivers.sync import make_frameset
 
-    from appliance.rig import Camera, Rig, save_rig
+    from appliance.geometry.rig import Camera, Rig, save_rig
 
     names = [f"array0/cam{i}" for i in range(5)]
     given = Rig(Camera(n, c.size, c.K, c.dist, c.R, c.t) for n, c in zip(names, rig5.cameras))

@@ -1,4 +1,4 @@
-"""appliance.calibrate on caliscope's real four-camera ChArUco recording, compared
+"""appliance.tools.calibrate on caliscope's real four-camera ChArUco recording, compared
 with caliscope's own result (skipped where ../shared/data is absent).
 
 caliscope's intrinsics came from separate intrinsic recordings that are not in the
@@ -12,8 +12,8 @@ import csv
 import numpy as np
 import pytest
 
-from appliance.calibrate import BoardDetector, calibrate, collect, load_board, open_source
-from appliance.rig import load_rig
+from appliance.tools.calibrate import BoardDetector, calibrate, collect, load_board, open_source
+from appliance.geometry.rig import load_rig
 
 ORIGIN_SYNC = 80        # caliscope's capture_volume.toml
 

@@ -12,7 +12,7 @@ CONFIG = Path(__file__).resolve().parents[1] / "config"
 
 @pytest.mark.parametrize("name,views", [("box-5cam.toml", 5), ("box-10cam.toml", 10)])
 def test_shipped_configs(name, views):
-    from appliance.runtime import build_rig
+    from appliance.pipeline.build import build_rig
 
     cfg = load_config(CONFIG / name)
     assert len(build_rig(cfg)) == views
@@ -25,8 +25,10 @@ def test_unknown_key_names_file_path_and_allowed(tmp_path):
     p.write_text("[detector]\nmodle = 'x.onnx'\n")
     with pytest.raises(ConfigError) as e:
         load_config(p)
-    assert str(e.value) == (f"{p}: detector.modle: unknown key; allowed here: conf_threshold, defer_full, "
-                            "full_every, head_model, input, iou_threshold, kpt_conf_threshold, max_batch, max_windows, model, oks_sigmas, pose_every, providers, refine, staggered, threads, type, window")
+    assert str(e.value) == (f"{p}: detector.modle: unknown key; allowed here: came_in_px, "
+                            "conf_threshold, defer_full, follow_min_peak, follow_settle_px, full_every, head_model, input, "
+                            "iou_threshold, kpt_conf_threshold, max_batch, max_windows, model, oks_sigmas, pose_every, "
+                            "providers, refine, shaft_point_mm, staggered, threads, type, window, window_gate, window_merge")
 
 
 def test_bad_value_names_allowed_values(tmp_path):

@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from appliance.dataset import VARIANTS, Instance, _read_labels, crop_instances, head_box, head_crops, relabel, synth
+from appliance.lab.dataset import VARIANTS, Instance, _read_labels, crop_instances, head_box, head_crops, relabel, synth
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +138,7 @@ def test_head_crops_are_native_pixels_of_the_frame(ds, tmp_path):
 
 
 def test_jaw_a_is_left_of_the_shaft_axis():
-    from appliance.dataset import order_jaws
+    from appliance.lab.dataset import order_jaws
 
     # shaft from the upper right down to the wrist at (100, 100)
     kp = np.array([[90, 120, 2], [80, 95, 2], [100, 100, 2], [150, 50, 2]], float)
@@ -159,7 +159,7 @@ def test_jaw_a_is_left_of_the_shaft_axis():
 
 
 def test_synth_labels_have_ordered_jaws(ds):
-    from appliance.dataset import order_jaws, order_labels
+    from appliance.lab.dataset import order_jaws, order_labels
 
     out, _ = ds
     n = 0

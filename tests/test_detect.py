@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import pytest
 
-from appliance.detect import Detection, Detector, Letterbox, nms, rect_input
+from appliance.detect.model import Detection, Detector, Letterbox, nms, rect_input
 from appliance.errors import ModelError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -285,7 +285,7 @@ def _det(box, kps, conf=(0.9, 0.9, 0.9, 0.9), cls=0, score=0.8):
 
 
 def test_refine_merge_takes_the_window_inside_and_keeps_the_rest():
-    from appliance.windows import merge_refined as _merge
+    from appliance.detect.windows import merge_refined as _merge
 
     first = _det([300, 200, 420, 300], [[400, 290], [410, 280], [350, 250], [305, 205]], (0.5,) * 4)
     # window at (200, 150) of size 320x256 (W x H); its view of the grasper, in window pixels:
@@ -367,7 +367,7 @@ def _dataset() -> Path:
         return DATASET
     import tempfile
 
-    from appliance.dataset import synth
+    from appliance.lab.dataset import synth
 
     out = Path(tempfile.mkdtemp(prefix="easyvis-ds-"))
     synth(out, images=1, seed=7, val_images=20, progress=None)
@@ -387,7 +387,7 @@ def test_real_model_metadata(real):
 
 
 def test_real_model_finds_the_labelled_graspers(real):
-    from appliance.evaluate import box_iou, read_labels
+    from appliance.lab.evaluate import box_iou, read_labels
 
     files, frames = _dataset_frames("S1", 20)
     found = total = 0
@@ -432,7 +432,7 @@ def test_real_model_bad_frames_never_raise(real):
 
 
 def test_bench_detector_times_every_mode(fixed):
-    from appliance.bench_detect import bench, report
+    from appliance.lab.bench_detector import bench, report
 
     r = bench(fixed, _dataset(), sets=4, warmup=1, stock=False, block=2, window_hw=(128, 160), full_every=4,
               refine=True)
@@ -460,7 +460,7 @@ def test_real_model_in_chunks_equals_one_batch(real, real_model):
     """max_batch splits a frame set's views (and windows) into several calls: same detections,
     also on the next frame set (the chunks' bound buffers are reused, not stale)."""
     from appliance.config import parse_config
-    from appliance.runtime import render_clip
+    from appliance.sim.clip import render_clip
 
     clip = render_clip(parse_config({"source": {"fake": {"clip_frames": 2}}}))
     chunked = Detector(real_model, threads=2, max_batch=2)
@@ -479,7 +479,7 @@ def test_real_model_in_chunks_equals_one_batch(real, real_model):
 def test_bench_detector_clip_runs_the_configs_guided_stage():
     """bench detector --clip: the shipped config's tracker-guided stage over the fake clip, frame
     set after frame set (the stock predictor left out here)."""
-    from appliance.bench_detect import bench_guided, report_guided
+    from appliance.lab.bench_detector import bench_guided, report_guided
     from appliance.config import load_config
 
     if not SHIPPED.is_file():
@@ -496,7 +496,7 @@ def test_bench_detector_clip_runs_the_configs_guided_stage():
 
 def test_eval_detector_command_scores_the_dataset_at_the_input_asked(tmp_path, capsys):
     from appliance.cli import main
-    from appliance.evaluate import read_labels
+    from appliance.lab.evaluate import read_labels
 
     ds, out = _dataset(), tmp_path / "not-yet" / "e.json"
     assert main(["eval", "detector", "--data", str(ds), "--variants", "S1", "--limit", "10",

@@ -47,7 +47,7 @@ def _frames(n_per_variant: int = 5):
 
 @pytest.mark.parametrize("conf", [0.35, 0.05])
 def test_same_detections_as_ultralytics(model, yolo, conf):
-    from appliance.detect import Detector
+    from appliance.detect.model import Detector
 
     frames = _frames()
     det = Detector(model, conf_threshold=conf, iou_threshold=0.6, max_det=300)

@@ -13,10 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from appliance import doctor
+from appliance.tools import doctor
 from appliance.cli import main
 from appliance.config import load_config
-from appliance.doctor import FAIL, PASS, SKIP, WARN, diagnose, exit_code
+from appliance.tools.doctor import FAIL, PASS, SKIP, WARN, diagnose, exit_code
 
 FRAMES = "10"
 CAMERA_LINES = ("cameras", "frames", "exposure", "sync")
@@ -58,7 +58,7 @@ def _state_dir(tmp_path, monkeypatch):
 def display():
     """A display on its own port (a peer declaring its liveliness token), for the doctor to connect to."""
     from appliance.config.models import Zenoh
-    from appliance.publish import open_session
+    from appliance.publish.publisher import open_session
 
     port = free_port()
     session = open_session(Zenoh(listen=[f"tcp/127.0.0.1:{port}"]))
@@ -115,7 +115,7 @@ def test_a_warning_exits_1_and_the_table_shows_the_fix(tmp_path, capsys):
 
 
 def test_old_calibration_warns(tmp_path, capsys):
-    from appliance.rig import save_rig
+    from appliance.geometry.rig import save_rig
     from appliance.sim.rigs import sim_rig
 
     rig = tmp_path / "rig.toml"
@@ -145,7 +145,7 @@ def test_no_cameras(tmp_path, capsys):
 
 
 def test_cameras_but_no_frames(tmp_path):
-    from appliance.runtime import build_source
+    from appliance.pipeline.build import build_source
 
     cfg = load_config(write_config(tmp_path))
     source, clip = build_source(cfg)
@@ -165,7 +165,7 @@ def test_cameras_but_no_frames(tmp_path):
 
 
 def test_one_dead_camera_is_named(tmp_path):
-    from appliance.runtime import build_source
+    from appliance.pipeline.build import build_source
 
     cfg = load_config(write_config(tmp_path))
     source, clip = build_source(cfg)
@@ -176,7 +176,7 @@ def test_one_dead_camera_is_named(tmp_path):
 
 
 def test_frames_but_bad_calibration(tmp_path):
-    from appliance.rig import save_rig
+    from appliance.geometry.rig import save_rig
     from appliance.sim.rigs import perturb, sim_rig
 
     rig = tmp_path / "drifted.toml"
@@ -194,7 +194,7 @@ def test_frames_but_bad_calibration(tmp_path):
 
 
 def test_calibration_of_other_cameras_fails_on_the_calibration_line(tmp_path):
-    from appliance.rig import save_rig
+    from appliance.geometry.rig import save_rig
     from appliance.sim.rigs import sim_rig
 
     rig = tmp_path / "right.toml"
@@ -210,7 +210,7 @@ def test_calibration_of_other_cameras_fails_on_the_calibration_line(tmp_path):
 
 
 def test_recorded_session(tmp_path, capsys):
-    from appliance.record_cli import record
+    from appliance.tools.record import record
 
     path = write_config(tmp_path)
     cfg = load_config(path)
@@ -278,7 +278,7 @@ def test_v4l2_cameras_mapped_but_not_streaming(tmp_path):
 
 def test_a_running_appliance_on_the_port_is_checked_through(tmp_path, display):
     from appliance.config.models import Zenoh
-    from appliance.publish import Publisher
+    from appliance.publish.publisher import Publisher
 
     port = free_port()
     running = Publisher(Zenoh(listen=[f"tcp/127.0.0.1:{port}"], connect=[f"tcp/127.0.0.1:{display}"]), "box0")
@@ -356,7 +356,7 @@ def test_the_shipped_head_model_is_named_with_its_crops_and_peaks(tmp_path, caps
 
 def test_a_head_model_without_peaks_that_follows_alone_warns(tmp_path, capsys):
     onnx = pytest.importorskip("onnx", reason="the training extra (onnx) edits ONNX graphs")
-    from appliance.head import PEAKS
+    from appliance.detect.head import PEAKS
 
     head = Path(__file__).resolve().parents[1] / "models" / "easyvis-head.onnx"
     if not head.is_file():

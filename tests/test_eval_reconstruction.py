@@ -6,7 +6,7 @@ import numpy as np
 
 import pytest
 
-from appliance.eval_reconstruction import evaluate, format_table
+from appliance.lab.eval_reconstruction import evaluate, format_table
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +48,7 @@ def test_a_perturbed_rig_shows_in_the_numbers():
 def test_published_poses_with_unknown_jaws_are_counted_not_scored():
     from types import SimpleNamespace
 
-    from appliance.eval_reconstruction import pose_errors, pose_medians, score_poses
+    from appliance.lab.eval_reconstruction import pose_errors, pose_medians, score_poses
 
     g = np.array([[10.0, 0, 0], [-10.0, 0, 0], [0, 0, 20], [0, 0, 50]])
     truth = SimpleNamespace(keypoints_3d=g[None], shaft_axis=np.array([[0.0, 0, 1]]), opening_deg=np.array([30.0]))

@@ -7,7 +7,7 @@ import io
 import numpy as np
 import pytest
 
-from appliance.evaluate import (THRESHOLDS, Objects, box_iou, coco_ap, greedy_match, oks, read_labels, score,
+from appliance.lab.evaluate import (THRESHOLDS, Objects, box_iou, coco_ap, greedy_match, oks, read_labels, score,
                                 table)
 
 K = np.array([0.025, 0.025, 0.025, 0.05])
@@ -236,13 +236,13 @@ def test_map_equals_pycocotools(seed):
 def test_register_eval_and_bench_commands():
     import argparse
 
-    from appliance import bench_detect, eval_detector
+    from appliance.cli import bench_eval, eval_detector
 
     p = argparse.ArgumentParser(prog="appliance")
     sub = p.add_subparsers(dest="command", required=True)
     eval_detector.register(sub)
-    bench_detect.register(sub)
+    bench_eval.register_bench_detector(sub)
     a = p.parse_args(["eval", "detector", "--data", "runs/dataset", "--model", "m.onnx", "--out", "e.json"])
     assert a.func is eval_detector.cmd_eval_detector and a.model == "m.onnx" and a.variants == ["S1", "S2", "S3", "S4"]
     a = p.parse_args(["bench", "detector", "--sets", "30"])
-    assert a.func is bench_detect.cmd_bench_detector and a.sets == 30
+    assert a.func is bench_eval.cmd_bench_detector and a.sets == 30

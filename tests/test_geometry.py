@@ -3,10 +3,10 @@ ground truth and against a first-order error prediction."""
 import numpy as np
 import pytest
 
-from appliance.bpe import bpe
+from appliance.geometry.bpe import bpe
 from appliance.errors import GeometryError
 from appliance.sim.rigs import sim_rig
-from appliance.triangulate import dlt, shaft_direction, triangulate_robust
+from appliance.geometry.triangulate import dlt, shaft_direction, triangulate_robust
 
 
 @pytest.fixture(scope="module")

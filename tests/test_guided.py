@@ -6,9 +6,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from appliance.detect import Detector
-from appliance.guided import GuidedStage
-from appliance.reconstruct import Reconstruction, ToolEstimate
+from appliance.detect.model import Detector
+from appliance.detect.guided import GuidedStage
+from appliance.reconstruct.reconstructor import Reconstruction, ToolEstimate
 from appliance.sim.rigs import sim_rig
 
 from test_detect import ANCHORS, POSE_META, fixed_output_model
@@ -218,9 +218,10 @@ def test_guided_matches_full_passes_on_the_simulated_clip():
     import cv2
 
     from appliance.config import load_config
-    from appliance.runtime import build_detector, build_rig, render_clip
-    from appliance.reconstruct import Reconstructor
-    from appliance.track import Tracker
+    from appliance.pipeline.build import build_detector, build_rig
+    from appliance.sim.clip import render_clip
+    from appliance.reconstruct.reconstructor import Reconstructor
+    from appliance.reconstruct.track import Tracker
 
     from test_detect import SHIPPED
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from appliance.errors import ModelError
-from appliance.head import (CROP, NATIVE, SCALED, SHAFT_PER_JAW, CropGeometry, HeadModel, crop_transform, cut,
+from appliance.detect.head import (CROP, NATIVE, SCALED, SHAFT_PER_JAW, CropGeometry, HeadModel, crop_transform, cut,
                             head_axis, jaw_reach, to_crop, to_image)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -93,8 +93,8 @@ def test_bad_head_model_files_say_what_is_wrong(tmp_path):
 def test_the_shipped_head_model_says_its_crop_geometry():
     assert HeadModel(HEAD).geometry == SCALED and SCALED.jaw_px is not None
     # a model with no geometry in its metadata is the first head model: native-resolution crops
-    from appliance.head import read_geometry
-    from appliance.onnx_model import make_session
+    from appliance.detect.head import read_geometry
+    from appliance.detect.onnx_model import make_session
 
     assert read_geometry(make_session(POSE, ["CPUExecutionProvider"], 1, spin=False), POSE) == NATIVE
 
@@ -103,7 +103,7 @@ def test_the_shipped_head_model_says_its_crop_geometry():
 def test_head_model_brings_keypoints_nearer_the_truth(sim5):
     """Full passes of the pose model on rendered views, with and without the head model: the
     wrist and jaw tips of matched graspers against the simulator's truth (px)."""
-    from appliance.detect import Detector
+    from appliance.detect.model import Detector
     from appliance.sim.motion import BeanDrop
 
     plain = Detector(POSE, input_hw=(224, 288))
@@ -138,8 +138,8 @@ def test_add_peaks_keeps_the_keypoints_and_a_model_without_peaks_still_runs(tmp_
     """The shipped head model has its heatmaps' peaks as a second output (add_peaks, from the
     same weights); a head model without them (the first ones) runs as before, with NaN peaks."""
     onnx = pytest.importorskip("onnx", reason="the training extra (onnx) edits ONNX graphs")
-    from appliance.detect import Detection
-    from appliance.head import PEAKS, add_peaks
+    from appliance.detect.model import Detection
+    from appliance.detect.head import PEAKS, add_peaks
 
     shipped = HeadModel(HEAD)
     assert shipped.has_peaks and shipped.outputs == ["keypoints", PEAKS]

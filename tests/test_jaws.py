@@ -2,12 +2,12 @@
 import numpy as np
 import pytest
 
-from appliance.jaws import fit_jaws, tips
-from appliance.oracle import OracleDetector
-from appliance.reconstruct import Reconstructor
-from appliance.sim.meshes import JAW_LENGTH_MM
+from appliance.reconstruct.jaws import fit_jaws, tips
+from appliance.sim.oracle import OracleDetector
+from appliance.reconstruct.reconstructor import Reconstructor
+from appliance.render.meshes import JAW_LENGTH_MM
 from appliance.sim.motion import PORTS, BeanDrop
-from appliance.triangulate import project
+from appliance.geometry.triangulate import project
 
 
 def _jaw_error(k, gt):

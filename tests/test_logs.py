@@ -48,11 +48,11 @@ def test_journal_gets_structured_fields(tmp_path: Path):
     kind = setup_logging("INFO", journal_socket=str(journal),
                          sender=lambda MESSAGE, **kw: sent.append((MESSAGE, kw)))
     assert kind == "journal"
-    logging.getLogger("appliance.daemon").error("frame set late", extra=fields(camera="cam0", frame=7))
+    logging.getLogger("appliance.service.daemon").error("frame set late", extra=fields(camera="cam0", frame=7))
     (message, kw), = sent
     assert message == "frame set late"
     assert (kw["CAMERA"], kw["FRAME"], kw["PRIORITY"], kw["LOGGER"], kw["SYSLOG_IDENTIFIER"]) == (
-        "cam0", 7, "3", "appliance.daemon", "easyvis-appliance")
+        "cam0", 7, "3", "appliance.service.daemon", "easyvis-appliance")
 
 
 def test_bad_field_name_and_target():

@@ -1,4 +1,4 @@
-"""appliance.notify against a real AF_UNIX datagram socket standing in for systemd."""
+"""appliance.service.notify against a real AF_UNIX datagram socket standing in for systemd."""
 from __future__ import annotations
 
 import logging
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from appliance.notify import Notifier, Watchdog
+from appliance.service.notify import Notifier, Watchdog
 
 
 @pytest.fixture
@@ -65,7 +65,7 @@ def test_disabled_without_socket(monkeypatch: pytest.MonkeyPatch):
 
 def test_vanished_socket_warns_once_and_goes_on(tmp_path: Path, caplog: pytest.LogCaptureFixture):
     n = Notifier(str(tmp_path / "gone.sock"))
-    with caplog.at_level(logging.WARNING, logger="appliance.notify"):
+    with caplog.at_level(logging.WARNING, logger="appliance.service.notify"):
         assert n.watchdog() is False
         assert n.watchdog() is False
     warnings = [r.getMessage() for r in caplog.records]

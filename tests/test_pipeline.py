@@ -9,10 +9,10 @@ import pytest
 
 from appliance.config import parse_config
 from drivers.fake import clip_frame
-from appliance.pipeline import Pipeline
-from appliance.runtime import render_clip
-from appliance.schema import ControlMessage
-from appliance.stats import Degrader
+from appliance.pipeline.loop import Pipeline
+from appliance.sim.clip import render_clip
+from appliance.publish.schema import ControlMessage
+from appliance.pipeline.stats import Degrader
 
 
 def _port():
@@ -109,7 +109,7 @@ def test_guided_model_run_reports_its_passes(cfg, clip):
     assert s.frames_processed >= 5
     assert 0 <= passes["full"] + passes["windows"] - s.frames_processed <= 2
     assert passes["windows"] >= passes["full"] >= 1
-    from appliance.stats import LoopStats
+    from appliance.pipeline.stats import LoopStats
 
     assert f"(full {passes['full']} windows {passes['windows']})" in LoopStats(p.rig.names).line(s.model_dump())
     assert p.errors == []
@@ -143,7 +143,7 @@ def test_degrader_levels():
 
 
 def test_bench_cpu_share_splits_core_ms_by_thread():
-    from appliance.bench_pipeline import cpu_share, thread_cpu_s
+    from appliance.lab.bench_pipeline import cpu_share, thread_cpu_s
 
     before = {1: 1.0, 2: 0.5, 3: 0.0}
     after = {1: 3.0, 2: 0.5, 3: 1.0, 4: 0.2}          # thread 4 started meanwhile

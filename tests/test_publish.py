@@ -16,10 +16,11 @@ import zenoh
 
 from appliance.config.models import Zenoh
 from appliance.errors import ConfigError
-from appliance.publish import Publisher, open_session, zenoh_config
-from appliance.schema import (BeanPose, ControlMessage, FrameMeta, PoseMessage, StageStats, StatsMessage,
+from appliance.publish.publisher import Publisher, open_session, zenoh_config
+from appliance.publish.schema import (BeanPose, ControlMessage, FrameMeta, PoseMessage, StageStats, StatsMessage,
                               ToolPose)
-from appliance.watch import parse_control, register, same_host, watch
+from appliance.cli.tools import register_watch as register
+from appliance.tools.watch import parse_control, same_host, watch
 
 PREFIX = "easyvis-test"
 BOX = "box7"

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from appliance.oracle import OracleDetector
-from appliance.reconstruct import Reconstructor
+from appliance.sim.oracle import OracleDetector
+from appliance.reconstruct.reconstructor import Reconstructor
 from appliance.sim import Bean, Grasper, Scene
 from appliance.sim.motion import PORTS, BeanDrop
 
@@ -180,7 +180,7 @@ def test_two_handed_clip_two_tracks_that_keep_their_ids(gl_ctx):
     from appliance.sim import Renderer, Simulator
     from appliance.sim.motion import TwoHanded
     from appliance.sim.rigs import sim_rig
-    from appliance.track import Tracker
+    from appliance.reconstruct.track import Tracker
 
     rig = sim_rig(["left", "right"])
     sim = Simulator(rig, Renderer(640, 480, ctx=gl_ctx))
@@ -243,7 +243,7 @@ def test_a_tool_seen_in_two_views_starts_no_track_but_a_tracked_one_goes_on_with
     """Tracker.birth_views: a grasper no track claims is published only with its wrist in three
     views or more (two rays always nearly meet, so two views cannot check a wrist); once tracked
     it is published from two. birth_views=0 publishes the two-view tool at once."""
-    from appliance.track import Tracker
+    from appliance.reconstruct.track import Tracker
 
     fs = next(f for f in frames if (f.truth.visibility[:, 0, 2] == 2).sum() >= 3)
     dets = OracleDetector(noise_px=0.5, seed=4).detect_truth(fs.truth)

@@ -11,7 +11,8 @@ import pytest
 
 from appliance.cli import main
 from appliance.config import load_config
-from appliance.record_cli import record, replay_config, to_toml
+from appliance.tomlfile import dumps_toml
+from appliance.tools.record import record, replay_config
 from drivers.replay import ReplaySource
 
 
@@ -54,7 +55,7 @@ class Spy:
 
 @pytest.fixture
 def session(tmp_path, config_path):
-    from appliance.runtime import build_source
+    from appliance.pipeline.build import build_source
 
     cfg = load_config(config_path)
     source, clip = build_source(cfg)
@@ -86,7 +87,7 @@ def test_one_second_replays_frame_for_frame(session, config_path):
 
 
 def test_the_config_and_calibration_used_are_there(session, config_path):
-    from appliance.rig import load_rig
+    from appliance.geometry.rig import load_rig
     from appliance.sim.rigs import sim_rig
 
     rec, _, _ = session
@@ -101,8 +102,8 @@ def test_the_config_and_calibration_used_are_there(session, config_path):
 def test_replay_config_runs_the_pipeline(session, monkeypatch):
     """The written replay.toml through the real pipeline; the oracle on the recorded sync_index stands in
     for the model (none in this tree), so the BPE proves frames, timestamps and calibration line up."""
-    import appliance.pipeline as pipeline_mod
-    from appliance.runtime import OracleStage
+    import appliance.pipeline.loop as pipeline_mod
+    from appliance.sim.oracle import OracleStage
 
     rec, _, clip = session
     cfg = load_config(rec.replay_config)
@@ -121,7 +122,7 @@ def test_replay_config_runs_the_pipeline(session, monkeypatch):
 def test_replay_config_round_trips_the_config(config_path):
     cfg = load_config(config_path)
     data = replay_config(cfg, "calibration.toml")
-    assert tomllib.loads("\n".join(to_toml(data))) == data
+    assert tomllib.loads(dumps_toml(data)) == data
     assert data["detector"]["type"] == "onnx"       # the oracle needs the simulator
     assert Path(data["detector"]["model"]).is_absolute()
 

@@ -6,9 +6,9 @@ import pytest
 
 from appliance.config import Render as RenderConfig
 from appliance.config import Viewpoint
-from appliance.reconstruct import BeanEstimate, Reconstruction, ToolEstimate
-from appliance.render import NovelViews, scene_from_reconstruction, viewpoint_camera
-from appliance.sim.renderer import ID_BEAN0, ID_BOX, ID_CUP, ID_TOOL0
+from appliance.reconstruct.reconstructor import BeanEstimate, Reconstruction, ToolEstimate
+from appliance.render.novel import NovelViews, scene_from_reconstruction, viewpoint_camera
+from appliance.render.renderer import ID_BEAN0, ID_BOX, ID_CUP, ID_TOOL0
 
 
 def _rec(wrist=(10.0, 20.0, 40.0), shaft_dir=(0.3, -0.2, -0.93)) -> Reconstruction:

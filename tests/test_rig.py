@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from appliance.errors import CalibrationError
-from appliance.rig import Camera, Rig, load_rig, save_rig
+from appliance.geometry.rig import Camera, Rig, load_rig, save_rig
 
 K = [[500, 0, 320], [0, 500, 240], [0, 0, 1]]
 

@@ -3,10 +3,10 @@ import numpy as np
 import pytest
 
 from appliance.errors import RenderError
-from appliance.gl import create_context
+from appliance.render.gl import create_context
 from appliance.sim import OCCLUDED, OUTSIDE, VISIBLE, Grasper, Scene
 from appliance.sim.motion import PORTS, BeanDrop
-from appliance.sim.renderer import ID_TOOL0, PART_TIP
+from appliance.render.renderer import ID_TOOL0, PART_TIP
 
 
 def test_rendered_jaw_tip_is_at_its_keypoint(sim5):

@@ -14,7 +14,7 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("ultralytics")
 
-from appliance.train import _offline_env, model_yaml, widen_checkpoint  # noqa: E402
+from appliance.lab.train import _offline_env, model_yaml, widen_checkpoint  # noqa: E402
 
 
 def test_widened_keypoint_branch_predicts_what_the_narrow_one_did(tmp_path: Path):

@@ -11,11 +11,11 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from ..errors import ConfigError
-from ..tomlfile import read_toml
-from .base import Strict
-from .cameras import Calibration, FakeSource, ReplaySource, Sim, Source, UsbArray, V4L2Camera, V4L2Source
-from .models import Detector, Pipeline, Reconstruct, Render, Viewpoint, Zenoh
+from appliance.errors import ConfigError
+from appliance.tomlfile import read_toml
+from appliance.config.base import Strict
+from appliance.config.cameras import Calibration, FakeSource, ReplaySource, Sim, Source, UsbArray, V4L2Camera, V4L2Source
+from appliance.config.models import Detector, Pipeline, Reconstruct, Render, Viewpoint, Zenoh
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_CONFIG = REPO / "config" / "box-5cam.toml"

@@ -10,7 +10,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from .base import Strict
+from appliance.config.base import Strict
 
 # The predefined ArUco dictionaries of OpenCV (cv2.aruco.DICT_*).
 DICTIONARIES = tuple(

@@ -5,8 +5,8 @@ from typing import Literal
 
 from pydantic import Field
 
-from .base import Strict
-from .board import Board
+from appliance.config.base import Strict
+from appliance.config.board import Board
 
 
 class FakeSource(Strict):

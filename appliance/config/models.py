@@ -5,7 +5,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator
 
-from .base import Strict
+from appliance.config.base import Strict
 
 
 class Detector(Strict):
@@ -53,6 +53,22 @@ class Detector(Strict):
     # view meanwhile; its beans, confirmations and new tools count from the next frame set on.
     # Takes the pose model's whole-frame pass (about 9 ms at 192x256) off the latency (guided.py).
     defer_full: bool = False
+    # The guided stage's follow and window tunables (detect/guided.py); docs/results.md has the
+    # measurements behind each default.
+    shaft_point_mm: float = Field(30.0, gt=0, description=(
+        "how far up the shaft the image's shaft axis point is placed from the wrist, mm"))
+    follow_settle_px: float = Field(4.0, ge=0, description=(
+        "a followed wrist found within this of its crop's centre is not read again (the head model "
+        "is trained on crops about 5 px off)"))
+    follow_min_peak: float = Field(0.15, ge=0, lt=1, description=(
+        "a followed head whose heatmaps' mean peak is below this has gone (no detection), so a "
+        "withdrawn tool leaves no phantom"))
+    came_in_px: float = Field(30.0, gt=0, description=(
+        "two unexplained wrists in two views' whole frames that triangulate within this are one new tool"))
+    window_gate: float = Field(0.3, gt=0, le=1, description=(
+        "of the window's short side: how far a tracked tool may move between frame sets"))
+    window_merge: float = Field(0.15, gt=0, le=1, description=(
+        "of the window's short side: two heads closer than this are one tool"))
     # OKS per-keypoint constants k_i (paper eq. 7), per class: jaw, jaw, wrist, shaft for a
     # grasper; a bean's four slots all hold its centre, and a bean is ~15 px, so its k is wider
     # (k 0.1 of a 15 px bean: OKS 0.5 at ~1.8 px)

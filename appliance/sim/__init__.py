@@ -5,9 +5,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..rig import Rig
-from .renderer import ID_BEAN0, ID_TOOL0, Renderer, View
-from .scene import KEYPOINTS, Bean, Grasper, Look, Scene
+from appliance.geometry.rig import Rig
+from appliance.render.renderer import ID_BEAN0, ID_TOOL0, Renderer, View
+from appliance.render.scene import Bean, Grasper, Look, Scene
+from appliance.skeleton import KEYPOINTS
 
 VISIBLE, OCCLUDED, OUTSIDE = 2, 1, 0
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .meshes import BEAN_SIZE_MM, BOX_MM
-from .scene import Bean, Grasper, Scene
+from appliance.render.meshes import BEAN_SIZE_MM, BOX_MM
+from appliance.render.scene import Bean, Grasper, Scene
 
 PORTS = {"right": (105.0, -70.0, 160.0), "left": (-105.0, -70.0, 160.0)}
 CUPS = ((55.0, 30.0), (-55.0, 35.0))

@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..rig import Camera, Rig
+from appliance.geometry.rig import Camera, Rig
+from appliance.geometry.viewpoint import intrinsics, look_at
 
 # trocar tip and the point its axis aims at (mm, box frame)
 ARRAYS = {
@@ -16,25 +17,6 @@ ARRAYS = {
 }
 RING_RADIUS_MM = 26.0
 CAMERAS_PER_ARRAY = 5
-
-
-def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
-    """World-to-camera R, t (OpenCV axes: x right, y down, z forward)."""
-    eye, target, up = (np.asarray(v, float) for v in (eye, target, up))
-    f = target - eye
-    f /= np.linalg.norm(f)
-    r = np.cross(f, up)
-    if np.linalg.norm(r) < 1e-6:
-        r = np.cross(f, (0.0, 1.0, 0.0))
-    r /= np.linalg.norm(r)
-    d = np.cross(f, r)
-    R = np.stack([r, d, f])
-    return R, -R @ eye
-
-
-def intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:
-    fx = (width / 2) / np.tan(np.radians(hfov_deg) / 2)
-    return np.array([[fx, 0, (width - 1) / 2], [0, fx, (height - 1) / 2], [0, 0, 1.0]])
 
 
 def trocar_array(name: str, width: int = 640, height: int = 480, hfov_deg: float = 80.0) -> list[Camera]:

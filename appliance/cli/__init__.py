@@ -1,0 +1,222 @@
+"""The ``appliance`` command. Errors of the ApplianceError family are printed as
+one clear message (no traceback) with exit code 2."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from drivers.source import SourceError
+
+from appliance import report_file
+from appliance.cli.bench_eval import register_bench_detector, register_bench_pipeline, register_eval_reconstruction
+from appliance.cli.calibrate import register as register_calibrate
+from appliance.cli.common import training_venv, with_config
+from appliance.cli.eval_detector import register as register_eval_detector
+from appliance.cli.tools import register_doctor, register_record, register_watch
+from appliance.config import load_config
+from appliance.errors import ApplianceError
+
+
+def _config(args):
+    return load_config(getattr(args, "config", None))
+
+
+def cmd_run(args) -> int:
+    from appliance.service.daemon import run
+
+    cfg = load_config(args.config)
+    if args.oracle:
+        cfg = cfg.model_copy(update={"detector": cfg.detector.model_copy(update={"type": "oracle"})})
+    return run(cfg, duration_s=args.duration, quiet=args.quiet, publish=not args.no_publish)
+
+
+def cmd_config_check(args) -> int:
+    cfg = load_config(args.file)
+    print(f"{args.file}: ok (box {cfg.box!r}, source {cfg.source.type}, "
+          f"detector {cfg.detector.type}, {len(cfg.render.viewpoints)} viewpoint(s))")
+    return 0
+
+
+def cmd_snapshot(args) -> int:
+    """Render one frame set of the simulated box to a PNG contact sheet."""
+    import cv2
+    import numpy as np
+
+    from appliance.pipeline.build import build_rig
+    from appliance.sim import Simulator
+    from appliance.sim.motion import motion
+
+    cfg = _config(args)
+    out = report_file.prepare(args.out, "contact sheet", "snapshot.png")
+    if out.suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise ApplianceError(f"--out {out}: name a .png or .jpg file for the contact sheet")
+    rig = build_rig(cfg)
+    sim = Simulator(rig)
+    fs = sim.render(motion(cfg.sim.graspers, cfg.sim.seed, cfg.sim.marker).scene(args.time))
+    ims = [v.image for v in fs.views]
+    cols = 5 if len(ims) > 4 else len(ims)
+    while len(ims) % cols:
+        ims.append(np.zeros_like(ims[0]))
+    sheet = np.vstack([np.hstack(ims[i:i + cols]) for i in range(0, len(ims), cols)])
+    if args.scale != 1:
+        sheet = cv2.resize(sheet, None, fx=args.scale, fy=args.scale, interpolation=cv2.INTER_AREA)
+    if not cv2.imwrite(str(out), sheet):
+        raise ApplianceError(f"--out {out}: the contact sheet could not be written; name a file in a writable folder")
+    print(f"wrote {args.out}: {len(rig)} views of the simulated box at t={args.time:.2f} s")
+    return 0
+
+
+def cmd_dataset_synth(args) -> int:
+    from appliance.lab.dataset import synth
+
+    counts = synth(Path(args.out), args.images, seed=args.seed, val_images=args.val_images)
+    print(f"wrote {args.out}: {counts}")
+    return 0
+
+
+def cmd_dataset_relabel(args) -> int:
+    from appliance.lab.dataset import relabel
+
+    print(f"wrote {args.out}: {relabel(Path(args.src), Path(args.out))}")
+    return 0
+
+
+def cmd_dataset_crops(args) -> int:
+    from appliance.lab.dataset import head_crops
+
+    size = tuple(args.size) if args.size else (320, 256)
+    print(f"wrote {args.data}: {head_crops(Path(args.data), size=size, max_images=args.images, seed=args.seed)}")
+    return 0
+
+
+def cmd_dataset_order_jaws(args) -> int:
+    from appliance.lab.dataset import order_labels
+
+    print(f"ordered the jaws in {args.data}: {order_labels(Path(args.data))}")
+    return 0
+
+
+def cmd_train_head(args) -> int:
+    training_venv("torch")
+    from appliance.lab.train_head import train
+
+    r = train(Path(args.data), Path(args.out), minutes=args.minutes, seed=args.seed, jitter=args.jitter,
+              width=args.width, log=lambda m: print(m, flush=True))
+    print(f"exported {r['model']} sha256 {r['sha256']}: {r['val_split']} wrist {r['final']['wrist_px']:.2f} px, "
+          f"jaw {r['final']['jaw_px']:.2f} px (report {Path(args.out).with_suffix('.json')})")
+    return 0
+
+
+def cmd_train(args) -> int:
+    training_venv("ultralytics")
+    from appliance.lab.train import export, sha256, train
+
+    best = train(Path(args.data), Path(args.run), hours=args.hours, epochs=args.epochs,
+                 imgsz=args.imgsz, batch=args.batch, scale=args.scale, seed=args.seed,
+                 init=Path(args.init) if args.init else None, lr0=args.lr0, kpt_channels=args.kpt_channels)
+    if args.export:
+        out = export(best, Path(args.export))
+        print(f"exported {out} sha256 {sha256(out)}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="appliance", description="EasyVis real-time 3D visualization appliance")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def add(name, func, help_):
+        sp = sub.add_parser(name, help=help_, description=help_)
+        sp.set_defaults(func=func)
+        return sp
+
+    c = add("config", None, "check configuration files")
+    csub = c.add_subparsers(dest="config_command", required=True, metavar="ACTION")
+    cc = csub.add_parser("check", help="validate a config file")
+    cc.add_argument("file")
+    cc.set_defaults(func=cmd_config_check)
+
+    s = with_config(add("snapshot", cmd_snapshot, "render one frame set of the simulated box to a PNG"))
+    s.add_argument("--out", default="snapshot.png")
+    s.add_argument("--time", type=float, default=2.0, help="time in the bean-drop clip, s")
+    s.add_argument("--scale", type=float, default=0.5)
+
+    d = add("dataset", None, "make training data")
+    dsub = d.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")
+    ds = dsub.add_parser("synth", help="render an ST-Pose-style dataset (Ultralytics pose format)")
+    ds.add_argument("--out", required=True)
+    ds.add_argument("--images", type=int, default=3000)
+    ds.add_argument("--val-images", type=int, default=300)
+    ds.add_argument("--seed", type=int, default=0)
+    ds.set_defaults(func=cmd_dataset_synth)
+    dr = dsub.add_parser("relabel", help="rewrite grasper boxes as head boxes (datasets made before they were)")
+    dr.add_argument("--src", required=True)
+    dr.add_argument("--out", required=True)
+    dr.set_defaults(func=cmd_dataset_relabel)
+    dc = dsub.add_parser("crops", help="add native-resolution windows around grasper heads (for the refine pass)")
+    dc.add_argument("--data", required=True, help="dataset folder (its train split gets the crops)")
+    dc.add_argument("--images", type=int, default=None, help="at most this many crops")
+    dc.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="window size (default 320 256)")
+    dc.add_argument("--seed", type=int, default=0)
+    dc.set_defaults(func=cmd_dataset_crops)
+    do = dsub.add_parser("order-jaws", help="label jaw A as the tip left of the shaft axis (datasets made before)")
+    do.add_argument("--data", required=True)
+    do.set_defaults(func=cmd_dataset_order_jaws)
+
+    t = add("train", cmd_train, "train the pose model (needs the [train] extra) and export ONNX")
+    t.add_argument("--data", default="runs/dataset")
+    t.add_argument("--run", default="runs/train-t")
+    t.add_argument("--hours", type=float, default=1.5, help="wall-clock training budget")
+    t.add_argument("--epochs", type=int, default=100)
+    t.add_argument("--imgsz", type=int, default=320)
+    t.add_argument("--batch", type=int, default=16)
+    t.add_argument("--scale", choices=["t", "n"], default="t")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--export", default="", help="also export best.pt to this ONNX path")
+    t.add_argument("--init", default="", help="start from these weights (fine-tuning stage)")
+    t.add_argument("--lr0", type=float, default=None, help="initial learning rate (fine-tuning)")
+    t.add_argument("--kpt-channels", type=int, default=0,
+                   help="width of the keypoint branch of the head (0: Ultralytics' own, 12 at scale t)")
+
+    th = add("train-head", cmd_train_head, "train the grasper head model (head.py; the [train] extra) and export ONNX")
+    th.add_argument("--data", default="runs/dataset")
+    th.add_argument("--out", default="models/easyvis-head.onnx")
+    th.add_argument("--minutes", type=float, default=25.0, help="wall-clock training budget")
+    th.add_argument("--seed", type=int, default=0)
+    th.add_argument("--jitter", type=int, default=4, help="crops per labelled grasper, each placed with the detector's error")
+    th.add_argument("--width", type=int, default=8, help="channels of the first layer (x2, x4, x6 deeper)")
+
+    r = with_config(add("run", cmd_run, "run the appliance (default: the simulated box, the shipped model, "
+                                        "Zenoh on loopback)"))
+    r.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    r.add_argument("--oracle", action="store_true", help="use the simulator's ground truth as detector")
+    r.add_argument("--quiet", action="store_true", help="no stats line once a second")
+    r.add_argument("--no-publish", action="store_true", help="do not open a Zenoh session")
+    # in the order the old command modules were registered, so --help lists the same
+    register_eval_detector(sub)
+    register_bench_detector(sub)
+    register_watch(sub)
+    register_calibrate(sub)
+    register_doctor(sub)
+    register_eval_reconstruction(sub)
+    register_bench_pipeline(sub)
+    register_record(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ApplianceError as exc:
+        print(f"appliance: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except SourceError as exc:  # drivers/ has its own exception; same treatment
+        print(f"appliance: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,249 @@
+"""The EasyVis2 pipeline (paper Fig. 1-2): acquire -> detect -> reconstruct -> render -> publish.
+
+Three threads, each handing the newest item to the next through a one-slot
+mailbox, so acquisition never waits on rendering and a slow stage drops stale
+frame sets (counted) instead of falling behind:
+
+    acquire thread:  source.read()                         -> frames mailbox
+    main thread:     decode -> detect -> reconstruct -> track -> publish pose -> scene mailbox
+                     -> plan the next frame set's detection (detector.observe)
+                     (a frame set that waited nearly a frame interval gives way to the next:
+                     pipeline.catch_next_ms)
+    render thread:   render viewpoints (degrading when late) -> JPEG -> publish views
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import cv2
+
+from appliance.config import ApplianceConfig
+from appliance.publish.messages import pose_message
+from appliance.reconstruct.reconstructor import Reconstruction, Reconstructor
+from appliance.render.novel import NovelViews, load_background
+from appliance.pipeline.build import build_detector, build_rig, build_source
+from appliance.publish.schema import FrameMeta, StatsMessage
+from appliance.pipeline.stats import Degrader, LoopStats
+from appliance.reconstruct.track import Tracker
+
+log = logging.getLogger("appliance.pipeline.loop")
+
+
+class Mailbox:
+    """One slot; put() replaces an unread item (returns True if it did)."""
+
+    def __init__(self):
+        self._item = None
+        self._cv = threading.Condition()
+
+    def put(self, item) -> bool:
+        with self._cv:
+            replaced = self._item is not None
+            self._item = item
+            self._cv.notify()
+            return replaced
+
+    def get(self, timeout: float):
+        with self._cv:
+            if self._item is None:
+                self._cv.wait(timeout)
+            item, self._item = self._item, None
+            return item
+
+
+@dataclass
+class Processed:
+    fs: object            # drivers.source.FrameSet
+    rec: Reconstruction
+    started_ns: int       # when the main thread took the frame set
+
+
+class Pipeline:
+    def __init__(self, cfg: ApplianceConfig, publisher=None, source=None, clip=None, realtime: bool = True):
+        self.cfg = cfg
+        self.rig = build_rig(cfg)
+        if source is None:
+            source, clip = build_source(cfg, clip, realtime=realtime)
+        self.source, self.clip = source, clip
+        self.detector = build_detector(cfg, clip, self.rig)
+        self.reconstruct = Reconstructor.from_config(self.rig, cfg)
+        self.tracker = Tracker.from_config(cfg)
+        self.publisher = publisher
+        self.stats = LoopStats(self.rig.names, cfg.pipeline.warmup_frames)
+        self.degrader = Degrader(cfg.pipeline.budget_ms)
+        self.frames, self.scenes = Mailbox(), Mailbox()
+        self.stop = threading.Event()
+        self.first_done = threading.Event()
+        self.novel: NovelViews | None = None
+        self._viewpoint_updates: list = []
+        self.errors: list[str] = []
+        self.on_processed = None        # called with each Processed on the main thread (bench, tools)
+        self._gaps: collections.deque[int] = collections.deque(maxlen=15)   # ns between arrivals
+        self._arrived_ns = 0
+        self.period_ns = 0              # the median time between frame sets arriving
+        self.caught_next = 0            # times the main thread waited for the next frame set
+        self.realtime = realtime        # False (a replay as fast as it decodes): never wait for one
+
+    # -- acquire ---------------------------------------------------------------
+    def _acquire(self) -> None:
+        while not self.stop.is_set():
+            try:
+                fs = self.source.read(timeout_s=0.5)
+            except Exception as exc:  # a driver fault must not kill the loop: report, retry
+                self._fault("acquire", exc)
+                time.sleep(0.2)
+                continue
+            if fs is None:
+                if getattr(self.source, "finished", False):
+                    self.stop.set()
+                continue
+            # acquire = capture -> frame set in hand (sync, transfer; decode too for sources that
+            # deliver pixels), not the wait. MJPEG frames decode in step(), only if not dropped.
+            self.stats.time("acquire", (time.monotonic_ns() - fs.capture_ns) / 1e6)
+            self.stats.arrived(fs.missing)
+            now = time.monotonic_ns()
+            if self._arrived_ns:
+                self._gaps.append(now - self._arrived_ns)
+                self.period_ns = int(sorted(self._gaps)[len(self._gaps) // 2])
+            self._arrived_ns = now
+            if self.frames.put((fs, now)):
+                self.stats.drop()
+
+    # -- detect -> reconstruct (main thread) ------------------------------------
+    def step(self, fs) -> Processed:
+        started = time.monotonic_ns()
+        t0 = time.perf_counter()
+        self.detector.read(fs)                                        # decode what detect reads
+        td = time.perf_counter()
+        dets = self.detector.detect_frameset(fs)                      # detect
+        t1 = time.perf_counter()
+        rec = self.reconstruct(dets, self.tracker.priors())           # reconstruct
+        rec = self.tracker.update(rec, fs.capture_ns / 1e9)
+        t2 = time.perf_counter()
+        self.stats.time("decode", (td - t0) * 1e3)
+        self.stats.time("detect", (t1 - td) * 1e3)
+        self.stats.time("reconstruct", (t2 - t1) * 1e3)
+        if self.publisher is not None:                                # publish (pose first)
+            self.publisher.publish_pose(pose_message(self.cfg.box, fs, rec, self.rig.names))
+        return Processed(fs, rec, started)
+
+    # -- render -> publish (render thread) --------------------------------------
+    def _render(self) -> None:
+        try:
+            self.novel = NovelViews(self.cfg.render, load_background(self.cfg.render.background, self.cfg.resolve))
+        except Exception as exc:
+            self._fault("render", exc)
+            self.stop.set()
+            return
+        while not self.stop.is_set():
+            item = self.scenes.get(timeout=0.5)
+            if item is None:
+                continue
+            try:
+                self._render_one(item)
+            except Exception as exc:
+                self._fault("render", exc)
+
+    def _render_one(self, item: Processed) -> None:
+        level = self.degrader.level
+        t0 = time.perf_counter()
+        views = self.novel.render(item.rec, level)
+        if self.cfg.render.backprojection and level == 0:
+            views += [(f"overlay-{n}", im) for n, im in
+                      self.novel.backproject(item.rec, list(self.rig.cameras), item.fs.images())]
+        t1 = time.perf_counter()
+        q = [cv2.IMWRITE_JPEG_QUALITY, self.cfg.render.jpeg_quality]
+        for name, img in views:
+            jpeg = cv2.imencode(".jpg", img, q)[1].tobytes()
+            if self.publisher is not None:
+                self.publisher.publish_view(name, jpeg, FrameMeta(
+                    seq=item.fs.sequence, capture_ns=item.fs.capture_ns, publish_ns=0, view=name,
+                    width=img.shape[1], height=img.shape[0]))
+        t2 = time.perf_counter()
+        self.stats.time("render", (t1 - t0) * 1e3)
+        self.stats.time("publish", (t2 - t1) * 1e3)
+        now = time.monotonic_ns()
+        frame_ms = (now - item.started_ns) / 1e6
+        # The render levels are judged on the render stage's own time: rendering less only
+        # helps when rendering is what cannot keep the budget. A slow detect is already met by
+        # dropping stale frame sets; degrading the render then only showed the display half
+        # the frames at half size (bench pipeline: 166 views published for 322 poses).
+        level = self.degrader.update((t2 - t0) * 1e3)
+        self.stats.level = level
+        self.stats.frame_done((now - item.fs.capture_ns) / 1e6, item.rec.bpe_px,
+                              frame_ms > self.cfg.pipeline.budget_ms)
+        self.first_done.set()
+
+    def _fault(self, stage: str, exc: Exception) -> None:
+        msg = f"{stage}: {type(exc).__name__}: {exc}"
+        if len(self.errors) < 100:
+            self.errors.append(msg)
+        self.stats.note = msg[:200]
+        log.warning("%s", msg)
+
+    def on_control(self, msg) -> None:
+        if self.novel is not None:
+            self.novel.set_viewpoint(msg.name, msg.eye, msg.target, msg.fov_deg)
+
+    def status(self) -> StatsMessage:
+        snap = self.stats.snapshot(self.cfg.box, self.detector.provider)
+        return StatsMessage(**snap, detector_passes=self.detector.counters())
+
+    def _next_frameset(self):
+        """The newest frame set; or, if it has waited so long that the next is due within
+        ``pipeline.catch_next_ms``, the next one (the older counted as dropped)."""
+        item = self.frames.get(timeout=0.2)
+        if item is None:
+            return None
+        fs, arrived = item
+        catch_ms = self.cfg.pipeline.catch_next_ms
+        if catch_ms > 0 and self.period_ns and self.realtime:
+            left_ms = (arrived + self.period_ns - time.monotonic_ns()) / 1e6
+            if 0 < left_ms <= catch_ms:
+                newer = self.frames.get(timeout=(left_ms + 2.0) / 1e3)
+                if newer is not None:
+                    self.stats.drop()
+                    self.caught_next += 1
+                    fs = newer[0]
+        return fs
+
+    # -- the loop ----------------------------------------------------------------
+    def run(self, duration_s: float | None = None, on_second=None) -> None:
+        """Run until ``stop`` is set or ``duration_s`` passes; on_second(stats) once a second."""
+        self.source.open()
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(self.cfg.pipeline.switch_interval_ms / 1e3)
+        threads = [threading.Thread(target=self._acquire, name="acquire", daemon=True),
+                   threading.Thread(target=self._render, name="render", daemon=True)]
+        for t in threads:
+            t.start()
+        end = None if duration_s is None else time.monotonic() + duration_s
+        next_tick = time.monotonic() + self.cfg.pipeline.stats_interval_s
+        try:
+            while not self.stop.is_set() and (end is None or time.monotonic() < end):
+                fs = self._next_frameset()
+                if fs is not None:
+                    try:
+                        done = self.step(fs)
+                        if self.scenes.put(done):             # the render thread starts on it now
+                            self.stats.drop()
+                        self.detector.observe(done.rec)       # where to look next: off the latency path
+                        if self.on_processed is not None:
+                            self.on_processed(done)
+                    except Exception as exc:
+                        self._fault("detect/reconstruct", exc)
+                if time.monotonic() >= next_tick:
+                    next_tick += self.cfg.pipeline.stats_interval_s
+                    if on_second is not None:
+                        on_second(self.status())
+        finally:
+            self.stop.set()
+            for t in threads:
+                t.join(timeout=2.0)
+            self.source.close()
+            sys.setswitchinterval(switch)

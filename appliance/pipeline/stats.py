@@ -1,0 +1,129 @@
+"""Always-on loop statistics: per-stage timings (median, p99), counters, live BPE.
+
+Cheap enough to keep on in production: fixed-size ring buffers, percentiles
+computed once a second.
+"""
+from __future__ import annotations
+
+import collections
+import threading
+import time
+
+import numpy as np
+
+# decode: JPEG (MJPEG) frames that reach the loop still encoded; 0 for sources that deliver pixels
+STAGES = ("acquire", "decode", "detect", "reconstruct", "render", "publish")
+
+
+class Ring:
+    def __init__(self, n: int = 600):
+        self.buf = collections.deque(maxlen=n)
+
+    def add(self, v: float) -> None:
+        if v == v:  # not NaN
+            self.buf.append(v)
+
+    def summary(self) -> tuple[float, float]:
+        if not self.buf:
+            return float("nan"), float("nan")
+        a = np.fromiter(self.buf, float)
+        return float(np.median(a)), float(np.percentile(a, 99))
+
+
+class LoopStats:
+    def __init__(self, cameras: list[str], warmup: int = 10):
+        self.t0 = time.monotonic()
+        self.lock = threading.Lock()
+        self.stage = {s: Ring() for s in STAGES}
+        self.latency = Ring()
+        self.bpe = Ring(120)
+        self.frames_in = self.processed = self.dropped = self.misses = self.published = 0
+        self.views_missing = {c: 0 for c in cameras}
+        self.warmup = warmup
+        self.level = 0
+        self.note = ""
+        self._rate_mark = (time.monotonic(), 0)
+        self.fps = 0.0
+
+    def time(self, stage: str, ms: float) -> None:
+        if self.processed >= self.warmup:
+            with self.lock:
+                self.stage[stage].add(ms)
+
+    def arrived(self, missing) -> None:
+        """A frame set came in; ``missing``: the cameras it lacks."""
+        with self.lock:
+            self.frames_in += 1
+            for cam in missing:
+                self.views_missing[cam] = self.views_missing.get(cam, 0) + 1
+
+    def drop(self) -> None:
+        """A frame set was replaced unread (a stage was still busy with the one before)."""
+        with self.lock:
+            self.dropped += 1
+
+    def frame_done(self, latency_ms: float, bpe_px: float, over_budget: bool) -> None:
+        with self.lock:
+            self.processed += 1
+            if self.processed > self.warmup:
+                self.latency.add(latency_ms)
+                self.misses += int(over_budget)
+            self.bpe.add(bpe_px)
+
+    def tick_rate(self) -> float:
+        now, n = time.monotonic(), self.processed
+        t, n0 = self._rate_mark
+        if now - t > 0.5:
+            self.fps = (n - n0) / (now - t)
+            self._rate_mark = (now, n)
+        return self.fps
+
+    def snapshot(self, box: str, provider: str = "") -> dict:
+        with self.lock:
+            def ms(r):
+                m, p = r.summary()
+                return {"median_ms": round(m, 2), "p99_ms": round(p, 2)}
+
+            bpe = self.bpe.summary()[0]
+            return {"box": box, "uptime_s": round(time.monotonic() - self.t0, 1),
+                    "frames_in": self.frames_in, "frames_processed": self.processed,
+                    "frames_dropped": self.dropped, "deadline_misses": self.misses,
+                    "degrade_level": self.level, "fps": round(self.tick_rate(), 2),
+                    "latency": ms(self.latency), "stages": {s: ms(r) for s, r in self.stage.items()},
+                    "bpe_px": None if bpe != bpe else round(bpe, 3),
+                    "views_missing": dict(self.views_missing), "provider": provider, "note": self.note}
+
+    def line(self, snap: dict) -> str:
+        st = " ".join(f"{k}={v['median_ms']:.1f}/{v['p99_ms']:.1f}" for k, v in snap["stages"].items())
+        bpe = "-" if snap["bpe_px"] is None else f"{snap['bpe_px']:.2f}px"
+        miss = sum(snap["views_missing"].values())
+        passes = snap.get("detector_passes") or {}
+        guided = (f" (full {passes.get('full', 0)} windows {passes['windows']})"
+                  if passes.get("windows") else "")
+        return (f"{snap['fps']:5.1f} fps | in {snap['frames_in']} done {snap['frames_processed']}{guided} "
+                f"dropped {snap['frames_dropped']} late {snap['deadline_misses']} L{snap['degrade_level']} | "
+                f"latency {snap['latency']['median_ms']:.1f}/{snap['latency']['p99_ms']:.1f} ms | "
+                f"ms med/p99 {st} | BPE {bpe} | missing views {miss}")
+
+
+class Degrader:
+    """Raise the degrade level after 3 frames over budget in a row; lower it after
+    60 frames in a row under 60 % of the budget."""
+
+    def __init__(self, budget_ms: float, max_level: int = 3):
+        self.budget = budget_ms
+        self.max_level = max_level
+        self.level = 0
+        self._over = self._under = 0
+
+    def update(self, frame_ms: float) -> int:
+        if frame_ms > self.budget:
+            self._over, self._under = self._over + 1, 0
+            if self._over >= 3 and self.level < self.max_level:
+                self.level, self._over = self.level + 1, 0
+        else:
+            self._over = 0
+            self._under = self._under + 1 if frame_ms < 0.6 * self.budget else 0
+            if self._under >= 60 and self.level > 0:
+                self.level, self._under = self.level - 1, 0
+        return self.level

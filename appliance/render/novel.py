@@ -1,0 +1,148 @@
+"""Render: the reconstructed tools posed over the background, from virtual viewpoints.
+
+The grasper model is posed from its 3D skeleton: the shaft along the measured
+direction, rolled so the jaws open in the plane of the two jaw tips, opened to
+the measured angle. The background is the simulated box, or any mesh trimesh
+loads (e.g. an offline SfM/MVS reconstruction of the real box).
+
+Degrade levels, in the order the loop applies them when rendering and publishing
+a frame's views takes longer than the frame budget: 0 every viewpoint at full
+size; 1 only the first viewpoint; 2 the first at half resolution; 3 the first at
+half resolution, every other frame.
+"""
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import cv2
+import numpy as np
+import trimesh
+
+from appliance.config import Render as RenderConfig
+from appliance.config import Viewpoint
+from appliance.errors import RenderError
+from appliance.render.gl import create_context
+from appliance.reconstruct.reconstructor import Reconstruction
+from appliance.geometry.rig import Camera
+from appliance.render.renderer import Renderer
+from appliance.geometry.viewpoint import intrinsics, look_at
+from appliance.render.scene import Bean, Grasper, Look, Scene
+
+MAX_LEVEL = 3
+
+
+def viewpoint_camera(vp: Viewpoint, scale: float = 1.0) -> Camera:
+    w, h = max(16, int(vp.width * scale)), max(16, int(vp.height * scale))
+    R, t = look_at(vp.eye, vp.target, vp.up)
+    return Camera(vp.name, (w, h), intrinsics(w, h, vp.fov_deg), np.zeros(5), R, t)
+
+
+def scene_from_reconstruction(rec: Reconstruction, marker: bool = False) -> Scene:
+    graspers = []
+    for t in rec.tools:
+        k, u = t.keypoints_mm, t.shaft_dir
+        if not (np.isfinite(k[2]).all() and np.isfinite(u).all()):
+            continue
+        axis = -u  # wrist -> handle
+        port = k[2] + 250.0 * axis
+        g0 = Grasper(tuple(k[2]), tuple(port), 0.0, 0.0)
+        T0 = g0.transform()
+        roll = 0.0
+        if np.isfinite(k[:2]).all():
+            d = k[1] - k[0]
+            d -= (d @ axis) * axis
+            if np.linalg.norm(d) > 1e-6:
+                roll = float(np.degrees(np.arctan2(d @ T0[:3, 1], d @ T0[:3, 0])))
+        opening = t.jaw_angle_deg if np.isfinite(t.jaw_angle_deg) else 20.0
+        graspers.append(Grasper(tuple(k[2]), tuple(port), roll, float(opening)))
+    beans = tuple(Bean(tuple(b.position_mm)) for b in rec.beans)
+    return Scene(graspers=tuple(graspers), beans=beans, marker=marker)
+
+
+def load_background(spec: str, resolve) -> trimesh.Trimesh | None:
+    if spec == "sim":
+        return None
+    path = Path(resolve(spec))
+    try:
+        mesh = trimesh.load(path, force="mesh")
+    except Exception as exc:  # trimesh raises many types for bad files
+        raise RenderError(f"render.background: cannot load {path}: {exc}; give a PLY/OBJ/GLB "
+                          f"mesh in millimetres or \"sim\"") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise RenderError(f"render.background: {path} has no triangles")
+    return mesh
+
+
+class NovelViews:
+    """Renders the virtual viewpoints of the config; thread-safe viewpoint updates."""
+
+    def __init__(self, cfg: RenderConfig, background: trimesh.Trimesh | None = None, ctx=None,
+                 look: Look = Look()):
+        self.ctx = ctx or create_context()
+        self.background = background
+        self.look = look
+        self.viewpoints: list[Viewpoint] = list(cfg.viewpoints)
+        self._lock = threading.Lock()
+        self._renderers: dict[tuple[int, int], Renderer] = {}
+        self._static: dict[str, tuple[tuple, object]] = {}  # viewpoint -> (its pose and size, box layer)
+        self._frame = 0
+
+    def _renderer(self, w: int, h: int) -> Renderer:
+        if (w, h) not in self._renderers:
+            self._renderers[(w, h)] = Renderer(w, h, ctx=self.ctx, background=self.background)
+        return self._renderers[(w, h)]
+
+    def set_viewpoint(self, name: str, eye, target, fov_deg: float) -> None:
+        with self._lock:
+            for i, vp in enumerate(self.viewpoints):
+                if vp.name == name:
+                    self.viewpoints[i] = vp.model_copy(update=dict(eye=tuple(eye), target=tuple(target),
+                                                                   fov_deg=fov_deg))
+                    return
+            base = self.viewpoints[0] if self.viewpoints else Viewpoint(name=name, eye=tuple(eye))
+            self.viewpoints.append(base.model_copy(update=dict(name=name, eye=tuple(eye),
+                                                               target=tuple(target), fov_deg=fov_deg)))
+
+    def render(self, rec: Reconstruction, level: int = 0) -> list[tuple[str, np.ndarray]]:
+        """[(viewpoint name, (H, W, 3) BGR image)] at a degrade level."""
+        self._frame += 1
+        with self._lock:
+            vps = list(self.viewpoints)
+        if not vps or (level >= 3 and self._frame % 2):
+            return []
+        if level >= 1:
+            vps = vps[:1]
+        scale = 0.5 if level >= 2 else 1.0
+        scene = scene_from_reconstruction(rec)
+        out = []
+        for vp in vps:
+            cam = viewpoint_camera(vp, scale)
+            r = self._renderer(*cam.size)
+            out.append((vp.name, r.render(scene, cam, self.look, static=self._static_layer(vp, cam, r)).image))
+        return out
+
+    def _static_layer(self, vp: Viewpoint, cam: Camera, renderer: Renderer):
+        """The box from this viewpoint, drawn again only when the viewpoint moves or resizes."""
+        key = (tuple(vp.eye), tuple(vp.target), tuple(vp.up), vp.fov_deg, cam.size)
+        cached = self._static.get(vp.name)
+        if cached is None or cached[0] != key:
+            if cached is not None:
+                cached[1].release()
+            cached = self._static[vp.name] = (key, renderer.static_layer(cam, self.look))
+        return cached[1]
+
+    def backproject(self, rec: Reconstruction, cameras: list[Camera], images: list[np.ndarray | None],
+                    alpha: float = 0.6) -> list[tuple[str, np.ndarray]]:
+        """The paper's Fig. 6: the reconstruction rendered from each real camera, blended
+        over that camera's image where a tool or bean was drawn."""
+        scene = scene_from_reconstruction(rec)
+        out = []
+        for cam, img in zip(cameras, images):
+            if img is None:
+                continue
+            view = self._renderer(*cam.size).render(scene, cam, self.look, draw_box=False)
+            fg = (view.ids > 0)[..., None]
+            blend = cv2.addWeighted(img, 1 - alpha, view.image, alpha, 0)
+            out.append((cam.name, np.where(fg, blend, img)))
+        return out
