@@ -2,8 +2,11 @@
 
 Two layouts are read:
 
-- ours (drivers.record): ``session.json`` + ``<camera>.avi`` + ``timestamps.csv``
-  with ``sync_index,camera,capture_ns,sequence``;
+- ours (drivers.record): ``session.json`` + ``<camera>.mjpeg`` + ``timestamps.csv``
+  with ``sync_index,camera,capture_ns,sequence,offset,size`` (where each JPEG lies);
+  version 1 sessions have ``<camera>.avi`` (MJPG) and no offset,size. A session cut
+  short (``complete`` false: the recorder was killed or the disk filled) replays up to
+  its last whole row; a half-written row or JPEG at the end is left out;
 - caliscope's: ``cam_<id>.mp4`` + ``timestamps.csv`` with
   ``sync_index,cam_id,frame_time`` (seconds). Its cameras are named ``cam_<id>``.
 
@@ -19,13 +22,13 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import BinaryIO, Callable
 
 import cv2
 import numpy as np
 
 from .record import SESSION_FILE, SESSION_FORMAT, TIMESTAMPS_FILE
-from .source import CameraInfo, Frame, FrameSet, SourceError
+from .source import CameraInfo, EncodedFrame, Frame, FrameSet, SourceError
 from .sync import make_frameset
 
 
@@ -37,6 +40,8 @@ class RecordedFrame:
     camera: str
     capture_ns: int
     sequence: int
+    offset: int = -1        # byte offset and size of its JPEG in the camera's .mjpeg (version 2)
+    size: int = -1
 
 
 @dataclass
@@ -86,21 +91,40 @@ def _fps_from(sets: list[tuple[int, dict[str, RecordedFrame]]]) -> float:
 
 
 def _load_easyvis(d: Path) -> Recording:
-    meta = json.loads((d / SESSION_FILE).read_text())
+    try:
+        meta = json.loads((d / SESSION_FILE).read_text())
+    except ValueError as exc:
+        raise SourceError(f"{d / SESSION_FILE}: not JSON ({exc}); the session's metadata is damaged") from None
     if meta.get("format") != SESSION_FORMAT:
         raise SourceError(f"{d / SESSION_FILE}: format is {meta.get('format')!r}, "
                           f"expected {SESSION_FORMAT!r}")
     cameras = tuple(c["name"] for c in meta["cameras"])
     files = {c["name"]: d / c["file"] for c in meta["cameras"]}
+    for cam, path in files.items():
+        if not path.is_file():
+            raise SourceError(f"{d}: video of camera {cam} is missing ({path.name})")
     ts_path = d / TIMESTAMPS_FILE
+    complete = bool(meta.get("complete", True))
+    text = ts_path.read_text() if ts_path.is_file() else ""
+    if not complete and text and not text.endswith("\n"):
+        text = text[:text.rfind("\n") + 1]     # a row cut by the crash
     rows = []
-    with open(ts_path, newline="") as fh:
-        for n, row in enumerate(csv.DictReader(fh), start=2):
-            where = f"{ts_path}:{n}"
-            if row["camera"] not in files:
-                raise SourceError(f"{where}: camera {row['camera']!r} is not in {SESSION_FILE}")
-            rows.append(RecordedFrame(_int(row["sync_index"], where), row["camera"],
-                                      _int(row["capture_ns"], where), _int(row["sequence"], where)))
+    indexed = meta.get("version", 1) >= 2
+    ends = {c: files[c].stat().st_size for c in cameras}
+    for n, row in enumerate(csv.DictReader(text.splitlines()), start=2):
+        where = f"{ts_path}:{n}"
+        if row["camera"] not in files:
+            raise SourceError(f"{where}: camera {row['camera']!r} is not in {SESSION_FILE}")
+        r = RecordedFrame(_int(row["sync_index"], where), row["camera"],
+                          _int(row["capture_ns"], where), _int(row["sequence"], where),
+                          *((_int(row["offset"], where), _int(row["size"], where)) if indexed else ()))
+        if indexed and r.offset + r.size > ends[r.camera]:
+            if not complete:
+                break           # its JPEG did not reach the disk: the crash point
+            raise SourceError(f"{where}: the frame of camera {r.camera} at bytes {r.offset}-"
+                              f"{r.offset + r.size} is past the end of {files[r.camera].name} "
+                              f"({ends[r.camera]} bytes); the session is damaged")
+        rows.append(r)
     opt = {k: d / meta[k] if meta.get(k) else None for k in ("config", "calibration")}
     return Recording(d, "easyvis", cameras, files, _group(rows, ts_path), float(meta["fps"]),
                      meta, opt["config"], opt["calibration"])
@@ -149,6 +173,13 @@ def load_recording(directory: str | os.PathLike) -> Recording:
             raise SourceError(f"{d}: video of camera {cam} is missing ({path.name})")
     if not rec.sets:
         raise SourceError(f"{d / TIMESTAMPS_FILE}: no frames recorded")
+    if rec.kind == "easyvis" and rec.meta.get("version", 1) >= 2 and rec.meta.get("complete", True):
+        for cam, path in rec.files.items():     # a complete session: every byte is a listed frame
+            rows = rec.rows(cam)
+            end = rows[-1].offset + rows[-1].size if rows else 0
+            if path.stat().st_size != end:
+                raise SourceError(f"{path}: has {path.stat().st_size} bytes but {TIMESTAMPS_FILE} lists "
+                                  f"frames of camera {cam} up to byte {end}")
     return rec
 
 
@@ -174,7 +205,7 @@ class ReplaySource:
         self.realtime, self.speed, self.loop, self.rebase = realtime, speed, loop, rebase
         self.clock, self.sleep = clock, sleep
         self.finished = False
-        self._caps: dict[str, cv2.VideoCapture] = {}
+        self._caps: dict[str, cv2.VideoCapture | BinaryIO] = {}   # a video, or an .mjpeg file
         self._sizes: dict[str, tuple[int, int]] = {}
         self._next = 0
         self._t0_wall: int | None = None
@@ -194,9 +225,14 @@ class ReplaySource:
     def _open_videos(self) -> None:
         self._release()
         rec = self.recording
+        meta = {c["name"]: c for c in rec.meta.get("cameras", [])}
         for cam in rec.cameras:
             path = rec.files[cam]
-            # Our AVIs through OpenCV's own MJPEG reader (no FFmpeg); mp4 through FFmpeg.
+            if path.suffix == ".mjpeg":     # JPEGs one after another, found by their offsets
+                self._caps[cam] = open(path, "rb")
+                self._sizes[cam] = (meta.get(cam, {}).get("width", 0), meta.get(cam, {}).get("height", 0))
+                continue
+            # Version 1 AVIs through OpenCV's own MJPEG reader (no FFmpeg); mp4 through FFmpeg.
             api = cv2.CAP_OPENCV_MJPEG if path.suffix == ".avi" else cv2.CAP_FFMPEG
             cap = cv2.VideoCapture(str(path), api)
             if not cap.isOpened():
@@ -213,7 +249,10 @@ class ReplaySource:
 
     def _release(self) -> None:
         for cap in self._caps.values():
-            cap.release()
+            if isinstance(cap, cv2.VideoCapture):
+                cap.release()
+            else:
+                cap.close()
         self._caps.clear()
 
     def open(self) -> None:
@@ -263,6 +302,11 @@ class ReplaySource:
             r = rows.get(cam)
             if r is None:
                 frames.append(None)
+                continue
+            if r.offset >= 0:
+                fh = self._caps[cam]
+                fh.seek(r.offset)
+                frames.append(EncodedFrame(cam, fh.read(r.size), r.capture_ns + shift, r.sequence))
                 continue
             ok, image = self._caps[cam].read()
             if not ok:

@@ -64,23 +64,30 @@ def session(tmp_path: Path) -> Path:
 def test_session_layout(session: Path):
     assert sorted(p.name for p in session.iterdir()) == sorted(
         ["session.json", "timestamps.csv", "box.toml", "calibration.toml",
-         "array0_cam0.avi", "array0_cam1.avi", "array0_cam2.avi"])
+         "array0_cam0.mjpeg", "array0_cam1.mjpeg", "array0_cam2.mjpeg"])
     meta = json.loads((session / "session.json").read_text())
-    assert meta["format"] == "easyvis-session" and meta["version"] == 1 and meta["complete"]
+    assert meta["format"] == "easyvis-session" and meta["version"] == 2 and meta["complete"]
     assert meta["frame_sets"] == N_SETS and meta["fps"] == 50.0
     assert [c["frames"] for c in meta["cameras"]] == [12, 11, 12]
-    assert meta["cameras"][1] == {"name": "array0/cam1", "file": "array0_cam1.avi", "width": 160,
+    assert meta["cameras"][1] == {"name": "array0/cam1", "file": "array0_cam1.mjpeg", "width": 160,
                                   "height": 120, "fps": 50.0, "device": "/dev/easyvis/array0/cam1",
                                   "serial": "EV0-CAM1", "frames": 11}
     assert (meta["config"], meta["calibration"]) == ("box.toml", "calibration.toml")
     assert meta["start_ns"] == T0 - 0 and meta["end_ns"] == T0 + 11 * 20 * MS
     with open(session / "timestamps.csv") as fh:
         rows = list(csv.reader(fh))
-    assert rows[0] == ["sync_index", "camera", "capture_ns", "sequence"]
-    assert rows[1:4] == [["0", "array0/cam0", str(T0), "100"],
-                         ["0", "array0/cam1", str(T0 + MS), "100"],
-                         ["0", "array0/cam2", str(T0 - 2 * MS), "100"]]
+    assert rows[0] == ["sync_index", "camera", "capture_ns", "sequence", "offset", "size"]
+    assert [r[:5] for r in rows[1:4]] == [["0", "array0/cam0", str(T0), "100", "0"],
+                                         ["0", "array0/cam1", str(T0 + MS), "100", "0"],
+                                         ["0", "array0/cam2", str(T0 - 2 * MS), "100", "0"]]
     assert len(rows) == 1 + 35
+    # each camera's file is its JPEGs back to back, each where its row says
+    for cam in ("array0/cam0", "array0/cam2"):
+        data = (session / camera_filename(cam)).read_bytes()
+        mine = [(int(r[4]), int(r[5])) for r in rows[1:] if r[1] == cam]
+        assert [o for o, _ in mine] == list(np.cumsum([0] + [n for _, n in mine[:-1]]))
+        assert sum(n for _, n in mine) == len(data)
+        assert all(data[o:o + 2] == b"\xff\xd8" and data[o + n - 2:o + n] == b"\xff\xd9" for o, n in mine)
 
 
 def test_replay_gives_back_what_was_recorded(session: Path):
@@ -167,7 +174,7 @@ def test_writer_refuses_wrong_image_and_existing_session(session: Path, tmp_path
         stray = Frame("cam9", np.zeros((64, 96, 3), np.uint8), T0, 0)
         with pytest.raises(SourceError, match=r"frame from camera 'cam9', which is not in the session"):
             w.write(make_frameset(0, ["cam9"], [stray]))
-    assert camera_filename("array0/cam3") == "array0_cam3.avi"
+    assert camera_filename("array0/cam3") == "array0_cam3.mjpeg"
 
 
 def test_replay_errors(session: Path, tmp_path: Path):
@@ -175,16 +182,23 @@ def test_replay_errors(session: Path, tmp_path: Path):
         ReplaySource(tmp_path / "nothing")
     assert str(err.value) == (f"{tmp_path / 'nothing'}: not a recorded session (no session.json "
                               f"or timestamps.csv); record one with `appliance record`")
-    # Cut the last row: video and timestamps disagree, which must not pass silently.
+    # Cut the last row of a complete session: video and timestamps disagree, which must not pass silently.
     ts = session / "timestamps.csv"
-    ts.write_text("".join(ts.read_text().splitlines(keepends=True)[:-1]))
-    src = ReplaySource(session, realtime=False)
+    lines = ts.read_text().splitlines(keepends=True)
+    ts.write_text("".join(lines[:-1]))
+    size = (session / "array0_cam2.mjpeg").stat().st_size
+    last = int(lines[-1].split(",")[4])
     with pytest.raises(SourceError) as err:
-        src.open()
-    assert str(err.value) == (f"{session / 'array0_cam2.avi'}: has 12 frames but timestamps.csv "
-                              f"lists 11 for camera array0/cam2")
-    (session / "array0_cam0.avi").unlink()
-    with pytest.raises(SourceError, match=r": video of camera array0/cam0 is missing \(array0_cam0.avi\)$"):
+        ReplaySource(session, realtime=False)
+    assert str(err.value) == (f"{session / 'array0_cam2.mjpeg'}: has {size} bytes but timestamps.csv "
+                              f"lists frames of camera array0/cam2 up to byte {last}")
+    # A row past the end of its file in a complete session
+    ts.write_text("".join(lines[:-1]) + lines[-1].replace(f",{last},", f",{size},"))
+    with pytest.raises(SourceError) as err:
+        load_recording(session)
+    assert str(err.value).endswith(f"is past the end of array0_cam2.mjpeg ({size} bytes); the session is damaged")
+    (session / "array0_cam0.mjpeg").unlink()
+    with pytest.raises(SourceError, match=r": video of camera array0/cam0 is missing \(array0_cam0.mjpeg\)$"):
         load_recording(session)
 
 
@@ -194,6 +208,71 @@ def test_unfinished_session_is_marked(tmp_path: Path):
     assert json.loads((tmp_path / "s" / "session.json").read_text())["complete"] is False
     w.close()
     assert json.loads((tmp_path / "s" / "session.json").read_text())["complete"] is True
+
+
+def test_checkpoints_keep_session_json_true_as_it_goes(tmp_path: Path):
+    """Every checkpoint_s the counts in session.json are those of the rows on disk; frames since the
+    last checkpoint are not listed yet (a kill -9 loses them, nothing before)."""
+    now = [0.0]
+    w = SessionWriter(tmp_path / "s", CAMS, checkpoint_s=1.0, clock=lambda: now[0]).open()
+    sets = recorded_sets()
+    for k, fs in enumerate(sets[:8]):
+        now[0] = k * 0.3            # a checkpoint at the write at 1.2 s (set 4); the next is due at 2.2 s
+        w.write(fs)
+    meta = json.loads((tmp_path / "s" / "session.json").read_text())
+    assert (meta["complete"], meta["frame_sets"], [c["frames"] for c in meta["cameras"]]) == (False, 5, [5, 5, 5])
+    assert meta["end_ns"] == sets[4].capture_ns
+    assert len((tmp_path / "s" / "timestamps.csv").read_text().splitlines()) == 1 + 15
+    rec = load_recording(tmp_path / "s")
+    assert [i for i, _ in rec.sets] == list(range(5))
+    assert not (tmp_path / "s" / "session.json.tmp").exists()
+    w.close()
+    assert json.loads((tmp_path / "s" / "session.json").read_text())["frame_sets"] == 8
+
+
+def test_a_session_cut_short_replays_to_its_last_whole_frame(session: Path):
+    """What a crash leaves: complete false, a half row at the end of timestamps.csv, a JPEG that
+    did not reach the disk in full. The replay gives the sets up to there, no error."""
+    meta = json.loads((session / "session.json").read_text())
+    meta["complete"] = False
+    (session / "session.json").write_text(json.dumps(meta))
+    ts = session / "timestamps.csv"
+    lines = ts.read_text().splitlines(keepends=True)
+    # set 11's cam0 row is whole, but its JPEG is cut; set 11's cam2 row is half written
+    cam0 = session / "array0_cam0.mjpeg"
+    cam0.write_bytes(cam0.read_bytes()[:-100])
+    ts.write_text("".join(lines[:-1]) + lines[-1][:9])
+    src = ReplaySource(session, realtime=False)
+    src.open()
+    got = list(src)
+    src.close()
+    assert [fs.sequence for fs in got] == list(range(11))
+    assert all(f.image is not None for fs in got for f in fs.frames if f is not None)
+
+
+def test_version_1_sessions_with_avis_still_replay(tmp_path: Path):
+    import cv2
+
+    d = tmp_path / "v1"
+    d.mkdir()
+    info = CAMS[0]
+    w = cv2.VideoWriter(str(d / "array0_cam0.avi"), cv2.CAP_OPENCV_MJPEG, cv2.VideoWriter.fourcc(*"MJPG"),
+                        50.0, (info.width, info.height), [cv2.VIDEOWRITER_PROP_QUALITY, 95])
+    rows = ["sync_index,camera,capture_ns,sequence\n"]
+    for k in range(4):
+        w.write(image(0, k, info))
+        rows.append(f"{k},{info.name},{T0 + k * 20 * MS},{k}\n")
+    w.release()
+    (d / "timestamps.csv").write_text("".join(rows))
+    (d / "session.json").write_text(json.dumps({
+        "format": "easyvis-session", "version": 1, "fps": 50.0, "frame_sets": 4, "complete": True,
+        "cameras": [{"name": info.name, "file": "array0_cam0.avi", "width": info.width, "height": info.height}]}))
+    src = ReplaySource(d, realtime=False)
+    src.open()
+    got = list(src)
+    src.close()
+    assert [fs.sequence for fs in got] == [0, 1, 2, 3]
+    assert np.abs(got[2].frames[0].image.astype(int) - image(0, 2, info)).mean() < 2.0
 
 
 def caliscope_csv() -> dict[int, dict[int, float]]:
