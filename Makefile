@@ -2,7 +2,7 @@
 PY := .venv/bin/python
 CONFIG ?= config/box-5cam.toml
 
-.PHONY: setup run test test-fast train-env snapshot bench clean model lock
+.PHONY: setup run test test-fast train-env snapshot config-docs bench clean model lock
 
 setup:
 	bash deploy/bootstrap.sh
@@ -21,6 +21,10 @@ train-env:
 
 snapshot: setup
 	.venv/bin/appliance snapshot --out docs/simulated-box.png
+
+# docs/config.md from the config models (run it after adding or changing a config field).
+config-docs: setup
+	.venv/bin/appliance config docs
 
 bench: setup
 	.venv/bin/appliance bench pipeline

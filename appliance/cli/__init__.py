@@ -38,6 +38,28 @@ def cmd_config_check(args) -> int:
     return 0
 
 
+def cmd_config_docs(args) -> int:
+    """Write docs/config.md from the config models, or (--check) say whether it is stale."""
+    from appliance.config.docs import DOCS, render, sections, stale
+
+    out = Path(args.out) if args.out else DOCS
+    text = render()
+    if args.check:
+        problem = stale(out, text)
+        if problem:
+            print(f"appliance: error: {problem}", file=sys.stderr)
+            return 1
+        print(f"{out}: up to date")
+        return 0
+    try:
+        out.write_text(text)
+    except OSError as exc:
+        raise ApplianceError(f"--out {out}: cannot write the config docs ({exc.strerror}); "
+                             "name a file in a writable folder") from None
+    print(f"wrote {out}: {len(sections())} sections")
+    return 0
+
+
 def cmd_snapshot(args) -> int:
     """Render one frame set of the simulated box to a PNG contact sheet."""
     import cv2
@@ -130,11 +152,17 @@ def build_parser() -> argparse.ArgumentParser:
         sp.set_defaults(func=func)
         return sp
 
-    c = add("config", None, "check configuration files")
+    c = add("config", None, "check configuration files and document their keys")
     csub = c.add_subparsers(dest="config_command", required=True, metavar="ACTION")
     cc = csub.add_parser("check", help="validate a config file")
     cc.add_argument("file")
     cc.set_defaults(func=cmd_config_check)
+    cd = csub.add_parser("docs", help="write docs/config.md (every key: type, default, description) "
+                                      "from the config models")
+    cd.add_argument("--out", default=None, help="the page to write or check (default: docs/config.md of the repo)")
+    cd.add_argument("--check", action="store_true",
+                    help="write nothing; exit 1 if the page differs from what the models generate")
+    cd.set_defaults(func=cmd_config_docs)
 
     s = with_config(add("snapshot", cmd_snapshot, "render one frame set of the simulated box to a PNG"))
     s.add_argument("--out", default="snapshot.png")

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import ValidationError
+from pydantic import Field, ValidationError
 
 from appliance.errors import ConfigError
 from appliance.tomlfile import read_toml
@@ -22,15 +22,20 @@ DEFAULT_CONFIG = REPO / "config" / "box-5cam.toml"
 
 
 class ApplianceConfig(Strict):
-    box: str = "box0"
-    source: Source = Source()
-    sim: Sim = Sim()
-    calibration: Calibration = Calibration()
-    detector: Detector = Detector()
-    reconstruct: Reconstruct = Reconstruct()
-    render: Render = Render()
-    zenoh: Zenoh = Zenoh()
-    pipeline: Pipeline = Pipeline()
+    box: str = Field("box0", description=(
+        "the box's name, the second part of every Zenoh key (`<prefix>/<box>/...`): one per box in a room"))
+    source: Source = Field(Source(), description="the camera source, chosen by source.type")
+    sim: Sim = Field(Sim(), description=(
+        "the simulated box trainer: the fake source's cameras, and the rig when no calibration file is set"))
+    calibration: Calibration = Field(Calibration(), description=(
+        "the rig (cameras' intrinsics and poses) and the board it is calibrated with"))
+    detector: Detector = Field(Detector(), description=(
+        "the pose model, the head model and the guided detect stage"))
+    reconstruct: Reconstruct = Field(Reconstruct(), description=(
+        "triangulation across the views, the jaw fit, the trocar ports and tracking"))
+    render: Render = Field(Render(), description="the novel views rendered and published")
+    zenoh: Zenoh = Field(Zenoh(), description="the Zenoh session the views, poses and stats go out on")
+    pipeline: Pipeline = Field(Pipeline(), description="the loop's budget, waits and statistics")
 
     def resolve(self, path: str) -> Path:
         """A path from the config, relative to the config file's folder (or the repo)."""

@@ -22,14 +22,22 @@ DICTIONARIES = tuple(
 class Board(Strict):
     """A printed calibration board (square and marker sizes in mm)."""
 
-    type: Literal["charuco", "chessboard"] = "charuco"
-    columns: int = Field(5, ge=2, le=100, description="squares across (x)")
+    type: Literal["charuco", "chessboard"] = Field("charuco", description=(
+        "charuco: chessboard squares with ArUco markers, found even when partly hidden; "
+        "chessboard: plain squares, all corners in view"))
+    columns: int = Field(5, ge=2, le=100, description=(
+        "squares across (x), as printed (OpenCV's CharucoBoard size)"))
     rows: int = Field(7, ge=2, le=100, description="squares down (y)")
-    square_mm: float = Field(12.0, gt=0)
-    marker_mm: float = Field(9.0, ge=0, description="ArUco marker side; ChArUco only")
-    dictionary: Literal[DICTIONARIES] = "DICT_4X4_1000"  # type: ignore[valid-type]
-    inverted: bool = False          # printed white-on-black: invert images before detecting
-    legacy_pattern: bool = False    # boards from OpenCV < 4.6 / calib.io with an even row count
+    square_mm: float = Field(12.0, gt=0, description=(
+        "a square's side as printed, mm: measure the print, or the whole rig's scale is off"))
+    marker_mm: float = Field(9.0, ge=0, description=(
+        "an ArUco marker's side as printed, mm, under square_mm; ChArUco only"))
+    dictionary: Literal[DICTIONARIES] = Field("DICT_4X4_1000", description=(  # type: ignore[valid-type]
+        "the ArUco dictionary the markers are from (OpenCV's `cv2.aruco.DICT_*`); ChArUco only"))
+    inverted: bool = Field(False, description=(
+        "printed white-on-black: the images are inverted before detecting"))
+    legacy_pattern: bool = Field(False, description=(
+        "a board from OpenCV < 4.6 or calib.io with an even row count (the older marker layout)"))
 
     @model_validator(mode="after")
     def _check(self) -> "Board":

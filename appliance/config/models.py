@@ -9,52 +9,58 @@ from appliance.config.base import Strict
 
 
 class Detector(Strict):
-    type: Literal["onnx", "oracle"] = "onnx"
-    model: str = "models/easyvis-pose.onnx"
+    type: Literal["onnx", "oracle"] = Field("onnx", description=(
+        "onnx: the pose model on ONNX Runtime (the product); oracle: the simulator's ground truth, "
+        "for tests and to bound what the rest of the pipeline can do"))
+    model: str = Field("models/easyvis-pose.onnx", description=(
+        "the pose model (YOLOv8-Pose exported to ONNX), relative to the config's folder; "
+        "the default is the shipped model"))
     providers: list[Literal["TensorrtExecutionProvider", "CUDAExecutionProvider",
-                            "CPUExecutionProvider"]] = ["CPUExecutionProvider"]
-    conf_threshold: float = Field(0.35, gt=0, lt=1)
-    iou_threshold: float = Field(0.6, gt=0, lt=1)
-    kpt_conf_threshold: float = Field(0.3, ge=0, lt=1)
-    threads: int = Field(2, ge=1, le=64)
-    # at most this many images per inference call (0: all views in one). ONNX Runtime keeps the
-    # largest call's activations, so 5 at a time caps that memory at a 5-view frame set's.
-    max_batch: int = Field(0, ge=0, le=64)
-    # second pass on a native-resolution window around each grasper (detect.py)
-    refine: bool = True
-    # the grasper head model (head.py): each grasper's wrist and jaw tips again, from a 96x96
-    # native-resolution crop turned along its shaft; empty: the pose model's keypoints as they are
-    head_model: str = ""
-    # network input [H, W] of the full pass (multiples of 32; empty: the frame letterboxed into
-    # the model's export size, 256x320 for 640x480). Smaller is faster and loses small objects.
-    input: list[int] = []
-    # native-resolution window [H, W] of the refine pass and of tracking (multiples of 32; empty:
-    # the network input, 256x320, the size of the training crops)
-    window: list[int] = []
-    # a full-frame detection every N frame sets; between them only windows around where the
-    # tracked graspers project (guided.py). 1: every frame set is a full one.
-    full_every: int = Field(1, ge=1, le=30)
-    # with full_every > 1: each view's full pass in its own frame set (view v when (k + v) %
-    # full_every == 0), windows in the others, so every frame set costs about the same
-    staggered: bool = False
-    # with full_every > 1: between full passes at most this many windows per frame set, shared by
-    # the tracked tools, each taking its views in turn; a view with neither a window nor a full
-    # pass is neither decoded nor run. 0: one window per tool in every view it is in. For 10
-    # views, where the triangulation has views to spare: a second tool then costs views per tool,
-    # not frame time (guided.py).
-    max_windows: int = Field(0, ge=0, le=256)
-    # with full_every > 1 and a head model: between full passes the pose model's window runs in a
-    # view every pose_every-th frame set; in the others the head model alone follows the tracked
-    # tools from where they project (a 96x96 crop, not a 160x224 window). 1: windows every frame
-    # set; 0: windows only where the pose model has not found the tool lately (guided.py).
-    pose_every: int = Field(1, ge=0, le=30)
-    # staggered, with pose_every != 1: a view's whole-frame pass runs after the frame set's pose
-    # is published (before the next is planned), and the head model follows the tools in that
-    # view meanwhile; its beans, confirmations and new tools count from the next frame set on.
-    # Takes the pose model's whole-frame pass (about 9 ms at 192x256) off the latency (guided.py).
-    defer_full: bool = False
-    # The guided stage's follow and window tunables (detect/guided.py); docs/results.md has the
-    # measurements behind each default.
+                            "CPUExecutionProvider"]] = Field(["CPUExecutionProvider"], description=(
+        "ONNX Runtime execution providers, the first available one used; CPU by default, "
+        "which every box PC has"))
+    conf_threshold: float = Field(0.35, gt=0, lt=1, description=(
+        "a detection scoring below this is dropped: lower finds more small or cut-off graspers "
+        "and more false ones"))
+    iou_threshold: float = Field(0.6, gt=0, lt=1, description=(
+        "non-maximum suppression: of two boxes of one class overlapping by more than this "
+        "intersection over union, the lower-scoring one is dropped"))
+    kpt_conf_threshold: float = Field(0.3, ge=0, lt=1, description=(
+        "a keypoint less confident than this counts as not seen in that view (it is not "
+        "triangulated from it)"))
+    threads: int = Field(2, ge=1, le=64, description=(
+        "ONNX Runtime intra-op threads; 2 for the 2-core box PCs the appliance was tuned on"))
+    max_batch: int = Field(0, ge=0, le=64, description=(
+        "at most this many images per inference call (0: all views in one); ONNX Runtime keeps "
+        "the largest call's activations, so 5 caps that memory at a 5-view frame set's"))
+    refine: bool = Field(True, description=(
+        "a second pass of the pose model on a native-resolution window around each grasper found"))
+    head_model: str = Field("", description=(
+        "the grasper head model (ONNX): each grasper's wrist and jaw tips again from a 96x96 "
+        "native-resolution crop turned along its shaft; empty: the pose model's keypoints as they are"))
+    input: list[int] = Field([], description=(
+        "network input [H, W] in px of the whole-frame pass (multiples of 32); smaller is faster "
+        "and loses small objects; empty: the model's export size (256x320 for 640x480)"))
+    window: list[int] = Field([], description=(
+        "native-resolution window [H, W] in px of the refine pass and of tracking (multiples of "
+        "32); empty: the network input, the size of the training crops"))
+    full_every: int = Field(1, ge=1, le=30, description=(
+        "a whole-frame detection every N frame sets, in between only windows where the tracked "
+        "graspers project (detect/guided.py); 1: every frame set is a whole one"))
+    staggered: bool = Field(False, description=(
+        "with full_every > 1: each view's whole frame in its own frame set (view v when "
+        "(k + v) % full_every == 0), so every frame set costs about the same"))
+    max_windows: int = Field(0, ge=0, le=256, description=(
+        "with full_every > 1: at most this many windows a frame set between whole frames, shared "
+        "by the tracked tools (unread views are not decoded); 0: one per tool in every view it is in"))
+    pose_every: int = Field(1, ge=0, le=30, description=(
+        "with full_every > 1 and a head model: the pose model's window every Nth frame set, the "
+        "head model alone following the tool in between; 1: every frame set; 0: only where the "
+        "pose model has not found the tool lately"))
+    defer_full: bool = Field(False, description=(
+        "staggered, with pose_every != 1: a view's whole-frame pass runs after the frame set's "
+        "pose is published (the head model follows the tool there meanwhile), taking it off the "
+        "latency"))
     shaft_point_mm: float = Field(30.0, gt=0, description=(
         "how far up the shaft the image's shaft axis point is placed from the wrist, mm"))
     follow_settle_px: float = Field(4.0, ge=0, description=(
@@ -69,11 +75,11 @@ class Detector(Strict):
         "of the window's short side: how far a tracked tool may move between frame sets"))
     window_merge: float = Field(0.15, gt=0, le=1, description=(
         "of the window's short side: two heads closer than this are one tool"))
-    # OKS per-keypoint constants k_i (paper eq. 7), per class: jaw, jaw, wrist, shaft for a
-    # grasper; a bean's four slots all hold its centre, and a bean is ~15 px, so its k is wider
-    # (k 0.1 of a 15 px bean: OKS 0.5 at ~1.8 px)
-    oks_sigmas: dict[str, list[float]] = {"grasper": [0.025, 0.025, 0.025, 0.05],
-                                          "bean": [0.1, 0.1, 0.1, 0.1]}
+    oks_sigmas: dict[str, list[float]] = Field({"grasper": [0.025, 0.025, 0.025, 0.05],
+                                                "bean": [0.1, 0.1, 0.1, 0.1]}, description=(
+        "OKS per-keypoint constants k_i (paper eq. 7) per class (jaw A, jaw B, wrist, shaft); "
+        "a bean's four slots all hold its centre and it is ~15 px across, so its k is wider "
+        "(0.1: OKS 0.5 at ~1.8 px)"))
 
     @field_validator("window", "input")
     @classmethod
@@ -97,45 +103,54 @@ class Detector(Strict):
 
 
 class Reconstruct(Strict):
-    reject_threshold_px: float = Field(10.0, gt=0)  # see config/box-5cam.toml
-    min_views: int = Field(2, ge=2)
-    association_threshold_px: float = Field(15.0, gt=0)
-    smoothing: bool = True
-    # One-Euro filter on the 3D keypoints (track.py): still tools steady, moving ones followed. With
-    # the head model's keypoints its lag costs more than its smoothing saves at 3 Hz / 0.05:
-    # bench/detect_modes.py --frames 300, 5 views, wrist / jaws median: 3 Hz, 0.05: 1.34 / 1.91 mm;
-    # 10, 0.1: 0.86 / 1.29; 5, 0.5: 0.72 / 1.12; 10, 1.0: 0.61 / 1.15; off: 0.64 / 1.01 mm.
-    one_euro_min_cutoff_hz: float = Field(10.0, gt=0)
-    one_euro_beta: float = Field(1.0, ge=0)
-    hold_ms: float = Field(300.0, ge=0)
-    # A tool that no track claims is published (and followed) only once its wrist is in this many
-    # views; a track goes on with two. bench/detect_modes.py --frames 300, shipped mode, phantoms
-    # (live poses > 15 mm from every true wrist) and wrist median, 3 against 0 (no rule): 5 views
-    # 1, 0.56 mm against 6, 0.59 mm; two tools 0, 0.41 against 2, 0.42; 10 views 3, 0.32 against
-    # 3, 0.33; two tools 7, 0.32 against 10, 0.33. Set to 2 or 0 where a tool is rarely in three.
-    birth_views: int = Field(3, ge=0)
-    # The box's trocar ports [x, y, z] in mm, rig frame. A grasper pivots in its port, so the
-    # shaft direction is wrist minus port: a ~170 mm baseline instead of eq. 1-2's 30 mm from the
-    # wrist to the shaft point. Each tool takes the port nearest in angle to its eq. 1-2 direction,
-    # if within port_max_deg (a wrong port list, a tool in an unlisted port); empty: eq. 1-2 alone.
-    # 30 deg: eq. 1-2 is 10 deg off for 1 frame in 10 here; two ports of a box are >= 50 deg apart.
-    ports: list[tuple[float, float, float]] = []
-    port_max_deg: float = Field(30.0, gt=0, le=90)
-    # The grasper's jaw length, wrist pivot to tip, in mm (the simulated tool's: 16). With it
-    # the two tips are fitted as one rigid, symmetric jaw pair about the shaft axis (roll and
-    # opening, appliance/jaws.py) instead of triangulated one by one; 0: triangulate each tip.
-    jaw_length_mm: float = Field(0.0, ge=0, le=100)
-    max_opening_deg: float = Field(90.0, gt=0, le=180)
+    reject_threshold_px: float = Field(10.0, gt=0, description=(
+        "a view is dropped from a keypoint's triangulation beyond this reprojection error, px; "
+        "10 keeps BPE under 3 px without dropping good views"))
+    min_views: int = Field(2, ge=2, description=(
+        "views a keypoint needs to be triangulated; 2, the fewest a point can be triangulated from"))
+    association_threshold_px: float = Field(15.0, gt=0, description=(
+        "a detection joins a tool hypothesis across views when it reprojects within this, px"))
+    smoothing: bool = Field(True, description=(
+        "One-Euro filter on the 3D keypoints (reconstruct/track.py): still tools steady, moving "
+        "ones followed"))
+    one_euro_min_cutoff_hz: float = Field(10.0, gt=0, description=(
+        "the One-Euro filter's cutoff at rest, Hz; lower is steadier and lags more, and with the "
+        "head model's keypoints lag costs more than smoothing saves"))
+    one_euro_beta: float = Field(1.0, ge=0, description=(
+        "the One-Euro filter's speed coefficient: how fast the cutoff rises with speed, so a "
+        "moving tool is followed with little lag"))
+    hold_ms: float = Field(300.0, ge=0, description=(
+        "a track that loses its detections is published at its last pose (marked held) this long, "
+        "ms, then dropped; 300 bridges about 9 missed frame sets at 30 fps"))
+    birth_views: int = Field(3, ge=0, description=(
+        "a tool no track claims is published only with its wrist in this many views (two rays "
+        "always nearly meet, so two cannot be checked); a track goes on with two; 0: no rule"))
+    ports: list[tuple[float, float, float]] = Field([], description=(
+        "the box's trocar ports [x, y, z], mm, rig frame: the shaft runs from the tool's port to "
+        "its wrist, a ~170 mm baseline against eq. 1-2's 30 mm; empty: eq. 1-2 alone"))
+    port_max_deg: float = Field(30.0, gt=0, le=90, description=(
+        "a tool takes the port nearest in angle to its eq. 1-2 direction only within this, deg "
+        "(a wrong list, an unlisted port); two ports of a box are >= 50 deg apart"))
+    jaw_length_mm: float = Field(0.0, ge=0, le=100, description=(
+        "the grasper's jaw length, wrist pivot to tip, mm: the two tips are fitted as one rigid, "
+        "symmetric jaw pair about the shaft (reconstruct/jaws.py); 0: each tip triangulated alone"))
+    max_opening_deg: float = Field(90.0, gt=0, le=180, description=(
+        "the widest jaw opening the jaw fit searches, deg; 90 is well beyond the simulated grasper's 48"))
 
 
 class Viewpoint(Strict):
-    name: str
-    eye: tuple[float, float, float]
-    target: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
-    fov_deg: float = Field(60.0, gt=5, lt=170)
-    width: int = Field(640, ge=16, le=4096)
-    height: int = Field(480, ge=16, le=4096)
+    name: str = Field(..., description=(
+        "the view's name, the last part of its Zenoh key (`<prefix>/<box>/view/<name>`)"))
+    eye: tuple[float, float, float] = Field(..., description=(
+        "where the virtual camera is, [x, y, z] mm in the rig frame"))
+    target: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description=(
+        "the point it looks at, mm; the rig frame's origin (the board's, on the box floor) by default"))
+    up: tuple[float, float, float] = Field((0.0, 0.0, 1.0), description=(
+        "the direction that is up in the image; the rig frame's z is up"))
+    fov_deg: float = Field(60.0, gt=5, lt=170, description="horizontal field of view, deg")
+    width: int = Field(640, ge=16, le=4096, description=(
+        "rendered image width, px; 640x480 by default, the cameras' size"))
+    height: int = Field(480, ge=16, le=4096, description="rendered image height, px")
 
     @field_validator("name")
     @classmethod
@@ -147,34 +162,43 @@ class Viewpoint(Strict):
 
 
 class Render(Strict):
-    background: str = "sim"     # "sim" = the simulated box, or a PLY/OBJ/GLB path
-    viewpoints: list[Viewpoint] = [Viewpoint(name="side", eye=(150.0, -170.0, 110.0),
-                                             target=(0.0, 15.0, 5.0))]
-    backprojection: bool = False  # also render each real camera's overlay (Fig. 6)
-    jpeg_quality: int = Field(80, ge=10, le=100)
+    background: str = Field("sim", description=(
+        "the box drawn behind the tools: \"sim\", the simulated box, or a PLY/OBJ/GLB mesh in mm"))
+    viewpoints: list[Viewpoint] = Field([Viewpoint(name="side", eye=(150.0, -170.0, 110.0),
+                                                   target=(0.0, 15.0, 5.0))], description=(
+        "the virtual viewpoints rendered and published; one side view by default, the view "
+        "the laparoscope cannot give"))
+    backprojection: bool = Field(False, description=(
+        "also render each real camera's view with the 3D model over it (the paper's Fig. 6)"))
+    jpeg_quality: int = Field(80, ge=10, le=100, description=(
+        "JPEG quality of the published views: higher is sharper and more bytes on the network"))
 
 
 class Zenoh(Strict):
-    mode: Literal["peer", "client"] = "peer"
-    listen: list[str] = ["tcp/127.0.0.1:7447"]
-    connect: list[str] = []
-    multicast_scouting: bool = False
-    prefix: str = "easyvis"
+    mode: Literal["peer", "client"] = Field("peer", description=(
+        "peer: displays connect to the appliance directly; client: it cannot listen and reaches "
+        "them through the router or peer in connect"))
+    listen: list[str] = Field(["tcp/127.0.0.1:7447"], description=(
+        "endpoints the session listens on; loopback by default, so nothing is exposed until set"))
+    connect: list[str] = Field([], description=(
+        "endpoints (a router or peers) to connect to, e.g. the operating-room network's router"))
+    multicast_scouting: bool = Field(False, description=(
+        "multicast and gossip scouting; off, so the session reaches only the endpoints named"))
+    prefix: str = Field("easyvis", description=(
+        "the first part of every key (`<prefix>/<box>/...`), to share a Zenoh network with others"))
 
 
 class Pipeline(Strict):
-    budget_ms: float = Field(33.3, gt=0)
-    # when the newest frame set has waited so long that the next one is due within this many ms,
-    # the main thread waits for the next one instead (the older is dropped as stale): a frame set
-    # that waited most of a frame interval is what makes the latency's tail. 0: never wait.
-    # bench pipeline, 5 views, one run: 0 ms 20.2 frame sets/s, latency 78.7 / 105.2 ms; 6 ms
-    # 19.9/s, 72.8 / 98.5 ms; 10 ms 19.9/s, 67.9 / 94.0 ms
-    catch_next_ms: float = Field(10.0, ge=0, le=100)
-    # how often Python hands the GIL between the loop's threads (sys.setswitchinterval; Python's
-    # default is 5 ms). A thread woken by a finished decode, inference or frame waits up to this
-    # for a thread busy in numpy. bench pipeline, 5 views, full_every 8, catch_next_ms 26: 1 ms
-    # 23.8 and 24.6 frame sets/s, latency 45.4 / 77.1 and 44.7 / 66.5 ms; 5 ms 23.0 and 21.9/s,
-    # 48.1 / 77.5 and 50.0 / 78.1 ms; 0.5 ms 23.9/s, 46.4 / 67.9 ms
-    switch_interval_ms: float = Field(1.0, gt=0, le=100)
-    stats_interval_s: float = Field(1.0, gt=0)
-    warmup_frames: int = Field(10, ge=0)
+    budget_ms: float = Field(33.3, gt=0, description=(
+        "a frame set's time budget, ms: one over it is a deadline miss, and renders over it "
+        "degrade the novel views; 33.3, one frame at 30 fps"))
+    catch_next_ms: float = Field(10.0, ge=0, le=100, description=(
+        "when the next frame set is due within this, ms, the loop waits for it instead of taking "
+        "the stale one (which makes the latency's tail); 0: never wait"))
+    switch_interval_ms: float = Field(1.0, gt=0, le=100, description=(
+        "how often Python hands the GIL between the loop's threads, ms (sys.setswitchinterval; "
+        "Python's 5 ms keeps a woken stage waiting on one busy in numpy)"))
+    stats_interval_s: float = Field(1.0, gt=0, description=(
+        "how often the stats line is printed and published, s"))
+    warmup_frames: int = Field(10, ge=0, description=(
+        "frame sets left out of the timing and latency figures at start, while the sessions warm up"))
