@@ -20,3 +20,7 @@ FLIP_IDX = (JAW_B, JAW_A, WRIST, SHAFT)
 # is skeleton slot HEAD_SLOTS[n].
 HEAD_KEYPOINTS = ("wrist", "jaw_a", "jaw_b")
 HEAD_SLOTS = tuple(KEYPOINTS.index(k) for k in HEAD_KEYPOINTS)
+
+# The paper's coloured labelling band on the shaft is no class of its own: in a labelling tool
+# it is a mask (or polygon) with this label, the dataset's marker mask (lab/labels_io.py).
+MARKER = "marker"
