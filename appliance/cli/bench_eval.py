@@ -9,7 +9,7 @@ from appliance import report_file
 from appliance.cli.common import subcommand_group, with_model_and_data
 from appliance.config import REPO, load_config
 from appliance.lab.bench_detector import bench, bench_guided, report, report_guided
-from appliance.lab.bench_pipeline import bench_one, format_result
+from appliance.lab.bench_pipeline import bench_naive_one, bench_one, format_naive, format_result
 from appliance.lab.eval_reconstruction import evaluate, format_table
 
 
@@ -85,7 +85,10 @@ def cmd_bench_pipeline(args) -> int:
     for c in configs:
         with ctx.Pool(1) as pool:
             r = pool.apply(bench_one, (Path(c), args.duration, args.detector, args.fps))
-        print(format_result(r), flush=True)
+        if args.naive:
+            with ctx.Pool(1) as pool:
+                r["naive"] = pool.apply(bench_naive_one, (Path(c), args.duration, args.detector, args.fps))
+        print(format_result(r) + ("\n" + format_naive(r["naive"], r) if args.naive else ""), flush=True)
         results.append(r)
     if args.out:
         report_file.write(args.out, json.dumps(results, indent=2) + "\n")
@@ -99,5 +102,7 @@ def register_bench_pipeline(sub) -> None:
     p.add_argument("--duration", type=float, default=20.0)
     p.add_argument("--detector", choices=["model", "oracle"], default="model")
     p.add_argument("--fps", type=float, default=None, help="override the fake arrays' frame rate")
+    p.add_argument("--naive", action="store_true",
+                   help="also run the straightforward one-thread pipeline on each config and print the ratio")
     p.add_argument("--out", default="")
     p.set_defaults(func=cmd_bench_pipeline)

@@ -186,6 +186,45 @@ def bench_one(config: Path, duration_s: float, detector: str, fps: float | None)
             "errors": pipe.errors[:5]}
 
 
+def bench_naive_one(config: Path, duration_s: float, detector: str, fps: float | None) -> dict:
+    """The straightforward pipeline (lab/naive.py) on ``config``, scored as bench_one scores the
+    product, for the ratio ``bench pipeline --naive`` prints."""
+    from drivers.fake import clip_frame
+
+    from appliance.lab.eval_reconstruction import pose_errors, pose_medians, score_poses
+    from appliance.lab.naive import run_naive
+    from appliance.service.daemon import limit_malloc_arenas
+    from appliance.sim.clip import render_clip
+
+    limit_malloc_arenas()
+    cfg = load_config(config)
+    upd = {}
+    if detector == "oracle":
+        upd["detector"] = cfg.detector.model_copy(update={"type": "oracle"})
+    if fps:
+        upd["source"] = cfg.source.model_copy(update={"fake": cfg.source.fake.model_copy(update={"fps": fps})})
+    cfg = cfg.model_copy(update=upd)
+    clip = render_clip(cfg)
+    err = pose_errors()
+    bounce = cfg.source.fake.replay == "bounce"
+    r = run_naive(cfg, duration_s, clip, on_processed=lambda fs, rec: score_poses(
+        rec, clip.truths[clip_frame(fs.sequence, len(clip.truths), bounce)], err))
+    return {**r, "config": str(config), "machine": machine(), "source_fps": cfg.source.fake.fps,
+            "viewpoints": len(cfg.render.viewpoints), "accuracy": pose_medians(err)}
+
+
+def format_naive(naive: dict, product: dict) -> str:
+    """The baseline's line and the product's ratio to it, same config, same run."""
+    a = naive.get("accuracy") or {}
+    return (f"    naive baseline (one thread, every view's whole frame each frame set, full decode, "
+            f"{naive['viewpoints']} viewpoint(s)): {naive['fps']:.1f} frame sets/s, latency median "
+            f"{naive['latency_ms']['median_ms']:.1f} ms p99 {naive['latency_ms']['p99_ms']:.1f} ms"
+            + (f", wrist {a['wrist_median']:.2f} mm, jaws {a['jaw_median'] or float('nan'):.2f} mm"
+               if a.get("tool_poses") else "")
+            + f"\n    product / naive: rate {product['fps'] / max(naive['fps'], 1e-9):.2f}x, latency median "
+            f"{naive['latency_ms']['median_ms'] / max(product['latency_ms']['median_ms'], 1e-9):.2f}x lower")
+
+
 def _accuracy_line(a: dict | None) -> str:
     if not a or not a.get("tool_poses"):
         return ""
