@@ -12,6 +12,7 @@ from appliance import report_file
 from appliance.cli.bench_eval import register_bench_detector, register_bench_pipeline, register_eval_reconstruction
 from appliance.cli.calibrate import register as register_calibrate
 from appliance.cli.common import training_venv, with_config
+from appliance.cli.display import register_display
 from appliance.cli.eval_detector import register as register_eval_detector
 from appliance.cli.tools import register_doctor, register_record, register_watch
 from appliance.config import load_config
@@ -229,6 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     register_eval_reconstruction(sub)
     register_bench_pipeline(sub)
     register_record(sub)
+    register_display(sub)
     return p
 
 

@@ -16,6 +16,7 @@ from appliance.tomlfile import read_toml
 from appliance.config.base import Strict
 from appliance.config.cameras import Calibration, FakeSource, ReplaySource, Sim, Source, UsbArray, V4L2Camera, V4L2Source
 from appliance.config.models import Detector, Pipeline, Reconstruct, Render, Viewpoint, Zenoh
+from appliance.config.display import Display
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_CONFIG = REPO / "config" / "box-5cam.toml"
@@ -36,6 +37,8 @@ class ApplianceConfig(Strict):
     render: Render = Field(Render(), description="the novel views rendered and published")
     zenoh: Zenoh = Field(Zenoh(), description="the Zenoh session the views, poses and stats go out on")
     pipeline: Pipeline = Field(Pipeline(), description="the loop's budget, waits and statistics")
+    display: Display = Field(Display(), description=(
+        "the operating-room display (appliance display): where its page is served, who may move the viewpoint"))
 
     def resolve(self, path: str) -> Path:
         """A path from the config, relative to the config file's folder (or the repo)."""
@@ -91,4 +94,4 @@ def _allowed_keys(loc: tuple) -> list[str]:
 __all__ = ["ApplianceConfig", "load_config", "parse_config", "DEFAULT_CONFIG", "REPO",
            "Calibration", "FakeSource", "ReplaySource", "Sim", "Source", "UsbArray",
            "V4L2Camera", "V4L2Source", "Detector", "Pipeline", "Reconstruct", "Render",
-           "Viewpoint", "Zenoh"]
+           "Viewpoint", "Zenoh", "Display"]

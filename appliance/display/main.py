@@ -1,0 +1,99 @@
+"""``appliance display``: run the gateway until SIGTERM / Ctrl-C (or ``duration``)."""
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+import sys
+from typing import TextIO
+
+from aiohttp import web
+
+from appliance.config import ApplianceConfig
+from appliance.config.models import Zenoh
+from appliance.display.access import Access
+from appliance.display.hub import client_of
+from appliance.display.orbit import Orbit
+from appliance.display.server import Gateway, tls_context
+from appliance.errors import ConfigError
+from appliance.service.notify import Notifier
+
+log = logging.getLogger(__name__)
+
+
+def daemon_endpoints(z: Zenoh) -> list[str]:
+    """Where the daemon of this config is reached: its listen endpoints (wildcards as loopback), else its router."""
+    if z.mode == "peer" and z.listen:
+        return [ep.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]") for ep in z.listen]
+    if z.connect:
+        return list(z.connect)
+    raise ConfigError("display: the config names no endpoint to reach the daemon: set display.connect "
+                      "or give --connect tcp/HOST:7447")
+
+
+def gateway_for(cfg: ApplianceConfig, endpoints: list[str] | None = None,
+                env: dict[str, str] | None = None) -> Gateway:
+    """The gateway a config describes (``endpoints`` overrides display.connect / zenoh.listen)."""
+    d = cfg.display
+    eps = list(endpoints or d.connect or daemon_endpoints(cfg.zenoh))
+    views = {vp.name: Orbit.from_eye(vp.eye, vp.target, vp.fov_deg) for vp in cfg.render.viewpoints}
+    return Gateway(d, client_of(cfg.zenoh, eps), views, Access.from_config(d, env))
+
+
+def page_url(cfg: ApplianceConfig, host: str, port: int) -> str:
+    scheme = "https" if cfg.display.tls_certificate else "http"
+    shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+    shown = f"[{shown}]" if ":" in shown else shown
+    return f"{scheme}://{shown}:{port}/?box={cfg.box}"
+
+
+async def serve(cfg: ApplianceConfig, gw: Gateway, host: str, port: int, duration: float | None = None,
+                out: TextIO = sys.stdout, stop: asyncio.Event | None = None) -> None:
+    """Serve until ``stop`` is set, SIGTERM/SIGINT, or ``duration`` seconds."""
+    ssl_ctx = tls_context(cfg.display, cfg.resolve)
+    runner = web.AppRunner(gw.app(), access_log=None, handle_signals=False)
+    await runner.setup()
+    site = web.TCPSite(runner, host, port, ssl_context=ssl_ctx, reuse_address=True)
+    try:
+        await site.start()
+    except OSError as exc:
+        await runner.cleanup()
+        raise ConfigError(f"display: cannot listen on {host}:{port}: {exc.strerror or exc}; choose another "
+                          f"display.port (or --port) or stop what listens there (`ss -ltnp`)") from None
+    bound = runner.addresses[0][1] if runner.addresses else port
+    stop = stop or asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for s in (signal.SIGTERM, signal.SIGINT):
+        try:
+            loop.add_signal_handler(s, stop.set)
+        except (NotImplementedError, RuntimeError, ValueError):   # not the main thread
+            pass
+    notifier = Notifier()
+    url = page_url(cfg, host, bound)
+    print(f"display: {url}  (Zenoh {', '.join(gw.hub.endpoints)}; {gw.access.describe()})", file=out, flush=True)
+    if not gw.loopback_only and not ssl_ctx:
+        log.warning("display: serving %s:%d without TLS: tokens and frames cross the network in clear; "
+                    "set display.tls_certificate and tls_private_key", host, bound)
+    notifier.ready(f"serving {url}")
+    try:
+        if duration:
+            try:
+                await asyncio.wait_for(stop.wait(), timeout=duration)
+            except asyncio.TimeoutError:
+                pass
+        else:
+            await stop.wait()
+    finally:
+        notifier.stopping("stopping")
+        await runner.cleanup()
+        notifier.close()
+
+
+def run(cfg: ApplianceConfig, endpoints: list[str] | None = None, host: str | None = None,
+        port: int | None = None, duration: float | None = None) -> int:
+    from appliance.logs import setup_logging
+
+    setup_logging()
+    gw = gateway_for(cfg, endpoints)
+    asyncio.run(serve(cfg, gw, host or cfg.display.host, cfg.display.port if port is None else port, duration))
+    return 0
