@@ -33,6 +33,10 @@ from appliance.reconstruct.track import Tracker
 
 log = logging.getLogger("appliance.pipeline.loop")
 
+# catch_next_ms is tuned at 30 fps (20 of 33 ms); at a higher rate it would exceed the frame period
+# and make every frame set wait for the next, halving the rate (5 views at 60 fps offered: 29.8/s)
+CATCH_NEXT_MAX_PERIOD = 0.6
+
 
 class Mailbox:
     """One slot; put() replaces an unread item (returns True if it did)."""
@@ -196,12 +200,13 @@ class Pipeline:
 
     def _next_frameset(self):
         """The newest frame set; or, if it has waited so long that the next is due within
-        ``pipeline.catch_next_ms``, the next one (the older counted as dropped)."""
+        ``pipeline.catch_next_ms`` (at most CATCH_NEXT_MAX_PERIOD of the frame period), the next one
+        (the older counted as dropped)."""
         item = self.frames.get(timeout=0.2)
         if item is None:
             return None
         fs, arrived = item
-        catch_ms = self.cfg.pipeline.catch_next_ms
+        catch_ms = min(self.cfg.pipeline.catch_next_ms, CATCH_NEXT_MAX_PERIOD * self.period_ns / 1e6)
         if catch_ms > 0 and self.period_ns and self.realtime:
             left_ms = (arrived + self.period_ns - time.monotonic_ns()) / 1e6
             if 0 < left_ms <= catch_ms:
