@@ -37,7 +37,7 @@ class ProtocolError(ValueError):
 
 
 class _In(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, strict=True)
 
 
 Name = Annotated[str, Field(pattern=NAME)]

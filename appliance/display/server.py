@@ -483,12 +483,13 @@ class Gateway:
                 return
             client.auth_failures += 1
             await asyncio.sleep(AUTH_DELAY_S)
-            if not self.access.operator_token:
-                client.error("no operator token is set on this display: nobody may move the viewpoint", "auth")
-            else:
-                client.error("wrong operator token", "auth")
+            text = ("no operator token is set on this display: nobody may move the viewpoint"
+                    if not self.access.operator_token else "wrong operator token")
             if client.auth_failures >= AUTH_FAILURES:
+                await client.ws.send_str(json.dumps({"type": "error", "error": text, "about": "auth"}))
                 await client.ws.close(code=CLOSE_UNAUTHORIZED, message=b"too many wrong tokens")
+            else:
+                client.error(text, "auth")
         else:
             self._move(client, msg)
 

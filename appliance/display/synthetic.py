@@ -80,7 +80,7 @@ class SyntheticBox:
     def __init__(self, listen: str | None, box: str, prefix: str = "easyvis", views: int = 5, fps: float = 30.0,
                  width: int = 640, height: int = 480, moving_pose: bool = False,
                  connect: str | None = None) -> None:
-        self.box, self.fps, self.moving = box, fps, moving_pose
+        self.box, self.fps, self.moving, self.listen = box, fps, moving_pose, listen
         self.names = ["side", *[f"cam{i}" for i in range(1, views)]][:views]
         tint = sum(box.encode()) * 37
         self.frames = [make_frames(v, width, height, tint=tint) for v in range(views)]

@@ -297,8 +297,13 @@
                               `${fmt(t.viewpoint.elevation_deg, 0)}°`;
       t.cap.textContent = cap;
     }
+    // numbers that stopped coming are not shown as if they were live
     const poseEl = $("pose");
-    poseEl.classList.toggle("stale", !state.poseAt || now - state.poseAt > state.noSignalMs);
+    const poseStale = !!state.poseAt && (linkDown || now - state.poseAt > state.noSignalMs);
+    if (poseStale && !poseEl.classList.contains("stale")) {
+      poseEl.textContent = "no pose since " + hhmmss(state.poseAt);
+    }
+    poseEl.classList.toggle("stale", poseStale);
     health(now, linkDown);
   }
 
