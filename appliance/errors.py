@@ -31,3 +31,10 @@ class ModelError(ApplianceError):
 
 class DeviceError(ApplianceError):
     """A camera or USB device is missing or misbehaving."""
+
+
+class StartError(ApplianceError):
+    """``appliance run`` cannot start with this config or calibration. A restart cannot fix that,
+    so it exits 78 (EX_CONFIG), which the unit does not restart on (RestartPreventExitStatus=)."""
+
+    exit_code = 78

@@ -9,8 +9,10 @@ Frame set ``sequence`` n shows clip frame ``clip_frame(n, len(clip), bounce)``: 
 """
 from __future__ import annotations
 
+import os
 import threading
 import time
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -33,7 +35,8 @@ class FakeTrocarArray:
     def __init__(self, cameras: Sequence[str], clip: Sequence[Sequence[bytes | np.ndarray]],
                  fps: float = 30.0, synced: bool = True, clock_offset_ns: dict[str, int] | None = None,
                  jitter_ns: int = 0, drop_rate: float = 0.0, seed: int = 0, realtime: bool = True,
-                 size: tuple[int, int] = (640, 480), stalled: Sequence[str] = (), bounce: bool = False):
+                 size: tuple[int, int] = (640, 480), stalled: Sequence[str] = (), bounce: bool = False,
+                 stalled_file: str | os.PathLike = ""):
         if not clip:
             raise SourceError("fake array: the clip is empty; render at least one frame set")
         if any(len(fs) != len(cameras) for fs in clip):
@@ -49,6 +52,9 @@ class FakeTrocarArray:
         self.realtime = realtime
         self.size = size
         self.stalled = set(stalled)  # cameras that deliver nothing (a dead view), settable live
+        # ... or from another process: the names in this file (read again when it changes)
+        self.stalled_file = Path(stalled_file) if stalled_file else None
+        self._stalled_stamp: tuple | None = None
         self.bounce = bool(bounce)
         self._rng = np.random.default_rng(seed)
         self._seq = 0
@@ -67,6 +73,22 @@ class FakeTrocarArray:
     def describe(self) -> list[CameraInfo]:
         return [CameraInfo(c, self.size[0], self.size[1], self.fps, device="fake", serial=f"FAKE{i:04d}")
                 for i, c in enumerate(self.cameras)]
+
+    def _read_stalled_file(self) -> None:
+        """self.stalled from stalled_file when the file changed (one stat a frame set); no file: none."""
+        try:
+            st = self.stalled_file.stat()
+            stamp = (st.st_mtime_ns, st.st_size, st.st_ino)
+        except OSError:
+            stamp = None
+        if stamp == self._stalled_stamp:
+            return
+        self._stalled_stamp = stamp
+        try:
+            text = self.stalled_file.read_text() if stamp else ""
+        except OSError:
+            text = ""
+        self.stalled = {line.strip() for line in text.splitlines() if line.strip()}
 
     def read(self, timeout_s: float = 1.0) -> FrameSet | None:
         with self._lock:
@@ -87,6 +109,8 @@ class FakeTrocarArray:
             self._seq = seq + 1
             if not self.realtime:
                 due = max(due, time.monotonic_ns())
+            if self.stalled_file is not None:
+                self._read_stalled_file()
             views = self.clip[clip_frame(seq, len(self.clip), self.bounce)]
             frames, stamps = [], []
             for v, cam in enumerate(self.cameras):

@@ -57,7 +57,12 @@ def camera_filename(camera: str) -> str:
 
 
 class DiskFull(SourceError):
-    """The disk holding a session filled up (ENOSPC), or the file-size limit was hit (EFBIG)."""
+    """The disk holding a session filled up (ENOSPC), or the file-size limit was hit (EFBIG).
+    file: the session file being written; errno and reason: the OS's."""
+
+    def __init__(self, message: str, file: str = "", errno_: int = errno.ENOSPC):
+        super().__init__(message)
+        self.file, self.errno, self.reason = file, errno_, os.strerror(errno_)
 
 
 def _write_all(fd: int, data: bytes) -> None:
@@ -154,9 +159,9 @@ class SessionWriter:
             return 0.0
         return (self._durable_end_ns - self._start_ns) / 1e9
 
-    def _full(self, exc: OSError, what: str) -> DiskFull:
-        why = "the file-size limit" if exc.errno == errno.EFBIG else "no space left on the disk"
-        return DiskFull(f"session {self.directory}: {what} failed: {why} ({os.strerror(exc.errno)})")
+    def _full(self, exc: OSError, file: str) -> DiskFull:
+        return DiskFull(f"session {self.directory}: writing {file} failed: {os.strerror(exc.errno)}",
+                        file, exc.errno)
 
     def open(self) -> "SessionWriter":
         d = self.directory
@@ -181,7 +186,7 @@ class SessionWriter:
         except OSError as exc:
             self._close_files()
             if exc.errno in (errno.ENOSPC, errno.EFBIG):
-                raise self._full(exc, "starting the session") from None
+                raise self._full(exc, Path(exc.filename or SESSION_FILE).name) from None
             raise SourceError(f"session {d}: cannot write there: {exc.strerror} "
                               f"({exc.filename or d}); is the disk writable?") from None
         self._next_checkpoint = self.clock() + self.checkpoint_s
@@ -223,7 +228,7 @@ class SessionWriter:
             except OSError as exc:
                 if exc.errno not in (errno.ENOSPC, errno.EFBIG):
                     raise
-                self._broken = self._full(exc, f"writing {camera_filename(frame.camera)}")
+                self._broken = self._full(exc, camera_filename(frame.camera))
                 self._salvage()
                 raise self._broken from None
             self._offsets[frame.camera] = at + len(jpeg)
@@ -267,7 +272,8 @@ class SessionWriter:
                 os.ftruncate(self._csv_fd, self._csv_size)
             except OSError:
                 pass
-            self._broken = self._broken or self._full(exc, f"writing {TIMESTAMPS_FILE} / {SESSION_FILE}")
+            file = TIMESTAMPS_FILE if self._rows else SESSION_FILE
+            self._broken = self._broken or self._full(exc, file)
             raise self._broken from None
         self._next_checkpoint = self.clock() + self.checkpoint_s
 

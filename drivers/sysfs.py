@@ -244,3 +244,19 @@ def assign_slots(devices: Sequence[VideoDevice],
     if problems:
         raise SourceError("\n".join(problems))
     return slots  # type: ignore[return-value]
+
+
+def locate(spec: str | Mapping[str, str | int], root: str | os.PathLike = "/sys",
+           dev: str | os.PathLike = "/dev", slot: str = "camera") -> str:
+    """The /dev node of the one capture device with identity ``spec``, looked up in sysfs now.
+
+    A camera replugged comes back under whatever /dev/videoN the kernel gives it, so a
+    reopen looks it up again instead of trying the node it had. SourceError (one line:
+    what was looked for, what is plugged in, the fix) when none or several match.
+    """
+    devices = list_video_devices(root, dev=dev, probe=False)
+    _, problems = match_slots(devices, {"array": {slot: spec}})
+    if problems:
+        raise SourceError(problems[0].removeprefix("array/"))
+    ident = parse_identity(spec)
+    return next(d.node for d in devices if _matches(d, ident))

@@ -100,18 +100,26 @@ class V4L2Camera:
     exposure_us: manual exposure in microseconds (sent in UVC's 100 us units;
       None leaves auto exposure). gain: raw driver units (None leaves it).
     retrieve() gives Frames of shape (height, width, 3) uint8 BGR.
+    locate: called on every open() for the node to open now (e.g. drivers.sysfs.locate by
+      serial or USB port), so a camera replugged under another /dev/videoN is found there;
+      it raises SourceError when the camera is not plugged in. None: always ``device``.
+    capture: makes the capture object from the node (default OpenCV's CAP_V4L2 backend;
+      tests give a stand-in with the same isOpened/set/get/grab/retrieve/release).
     """
 
     def __init__(self, name: str, device: str | int, width: int = 1280, height: int = 720,
                  fps: float = 30.0, fourcc: str = "MJPG", exposure_us: float | None = None,
                  gain: float | None = None, serial: str = "", buffers: int = 2,
-                 read_timeout_ms: int = 1000):
+                 read_timeout_ms: int = 1000, locate: Callable[[], str] | None = None,
+                 capture: Callable[[str | int], object] | None = None):
         if fourcc not in FOURCCS:
             raise SourceError(f"camera {name}: fourcc {fourcc!r} is not one of {', '.join(FOURCCS)}")
         self.name, self.device, self.serial = name, device, serial
         self.width, self.height, self.fps, self.fourcc = int(width), int(height), float(fps), fourcc
         self.exposure_us, self.gain = exposure_us, gain
         self.buffers, self.read_timeout_ms = buffers, read_timeout_ms
+        self.locate = locate
+        self._capture = capture or (lambda dev: cv2.VideoCapture(dev, cv2.CAP_V4L2))
         self.stats = CameraStats()
         self._cap: cv2.VideoCapture | None = None
         self._last_ns: int | None = None
@@ -123,6 +131,8 @@ class V4L2Camera:
 
     def open(self) -> None:
         """Open and configure the device; SourceError naming it (and the fix) if that fails."""
+        if self.locate is not None:
+            self.device = self.locate()
         dev = self.device
         if isinstance(dev, str):
             if not os.path.exists(dev):
@@ -131,7 +141,7 @@ class V4L2Camera:
             if not os.access(dev, os.R_OK | os.W_OK):
                 raise SourceError(f"camera {self.name}: no permission to open {dev}; add the "
                                   f"service user to group 'video' or install udev/99-easyvis.rules")
-        cap = cv2.VideoCapture(dev, cv2.CAP_V4L2)
+        cap = self._capture(dev)
         if not cap.isOpened():
             raise SourceError(f"camera {self.name}: OpenCV's V4L2 backend could not open {dev}; "
                               f"check it with `v4l2-ctl -d {dev} --all`")
@@ -205,11 +215,14 @@ class V4L2Source:
     trigger: a drivers.usb.HardwareTrigger started after every camera streams.
     require_all: open() fails unless every camera opens; otherwise the missing
       ones are retried with back-off (at least one must open).
+    wait_for_cameras: open() fails for no camera, even with none there: each missing one
+      is logged and retried with back-off (a daemon that must outlive an unplugged array).
     """
 
     def __init__(self, cameras: Sequence[V4L2Camera], sync: SoftwareSync | HardwareSync | None = None,
                  trigger=None, require_all: bool = True, backoff_initial_s: float = 0.5,
-                 backoff_max_s: float = 30.0, clock: Callable[[], int] = time.monotonic_ns):
+                 backoff_max_s: float = 30.0, clock: Callable[[], int] = time.monotonic_ns,
+                 wait_for_cameras: bool = False):
         if not cameras:
             raise SourceError("V4L2Source: no cameras configured")
         self.cameras = list(cameras)
@@ -219,6 +232,7 @@ class V4L2Source:
             sync = (HardwareSync(names) if trigger is not None
                     else SoftwareSync(names, tolerance_ns=int(0.5e9 / fps)))
         self.sync, self.trigger, self.require_all = sync, trigger, require_all
+        self.wait_for_cameras = wait_for_cameras
         self.clock = clock
         self._period_ns = int(1e9 / fps)
         self._backoff = {c.name: Backoff(backoff_initial_s, backoff_max_s) for c in cameras}
@@ -234,7 +248,10 @@ class V4L2Source:
             except SourceError as e:
                 errors.append(str(e))
                 self._lost(cam, str(e), count=False)
-        if errors and (self.require_all or len(errors) == len(self.cameras)):
+                if self.wait_for_cameras:
+                    log.warning("camera %s missing at start, retrying with back-off: %s", cam.name, e,
+                                extra={"CAMERA": cam.name})
+        if errors and not self.wait_for_cameras and (self.require_all or len(errors) == len(self.cameras)):
             self.close()
             raise SourceError("\n".join(errors))
         if self.trigger is not None:
@@ -251,6 +268,10 @@ class V4L2Source:
 
     def stats(self) -> dict[str, CameraStats]:
         return {c.name: c.stats for c in self.cameras}
+
+    def missing(self) -> dict[str, str]:
+        """The cameras not open now, each with why (its last error)."""
+        return {c.name: c.stats.last_error for c in self.cameras if not c.is_open}
 
     def _lost(self, cam: V4L2Camera, why: str, count: bool = True) -> None:
         cam.close()
@@ -272,10 +293,11 @@ class V4L2Source:
                 cam.stats.last_error = str(e)
                 backoff.failed(self.clock())
                 continue
+            log.info("camera %s open at %s after %d attempt(s)", cam.name, cam.device,
+                     backoff.failures, extra={"CAMERA": cam.name})
             backoff.reset()
             cam.stats.reopened += 1
             self._realign.add(cam.name)
-            log.info("camera %s reopened", cam.name, extra={"CAMERA": cam.name})
 
     def _aligned(self, frame: Frame) -> Frame:
         """In trigger mode, renumber a reopened camera's frames onto the pulse count of the others."""

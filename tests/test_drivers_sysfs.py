@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from drivers.source import SourceError
-from drivers.sysfs import (VideoDevice, assign_slots, list_video_devices, match_slots,
+from drivers.sysfs import (VideoDevice, assign_slots, list_video_devices, locate, match_slots,
                            parse_identity, query_formats)
 
 PCI = "devices/pci0000:00/0000:00:14.0"
@@ -180,3 +180,23 @@ def test_bad_identity_messages(spec: str, message: str):
 
 def test_identity_parsing():
     assert parse_identity("usb_id=0C45:6366, interface=2") == {"usb_id": "0c45:6366", "interface": 2}
+
+
+def unplug(root: Path, n: int) -> None:
+    """The kernel's side of pulling the cable: the class link of videoN goes."""
+    (root / "class" / "video4linux" / f"video{n}").unlink()
+
+
+def test_locate_finds_a_replugged_camera_under_its_new_node(sys_root: Path, tmp_path: Path):
+    dev = tmp_path / "dev"
+    assert locate("serial=EV0-CAM1", sys_root, dev, slot="cam1") == str(dev / "video2")
+    unplug(sys_root, 2)
+    with pytest.raises(SourceError) as err:
+        locate("serial=EV0-CAM1", sys_root, dev, slot="cam1")
+    assert str(err.value) == (
+        "cam1: no V4L2 capture device with serial=EV0-CAM1 (found: "
+        "video0 (1-2.1, serial EV0-CAM0, 0c45:6366), video4 (1-2.3, serial EV0-CAM2, 0c45:6366)); "
+        "plug the camera in, or fix its identity in the config (see `udevadm info /dev/videoN`)")
+    add_camera(sys_root, 7, "1-2.2", "EV0-CAM1")       # back, on the same port, as video7
+    assert locate("serial=EV0-CAM1", sys_root, dev, slot="cam1") == str(dev / "video7")
+    assert locate("port=1-2.2", sys_root, dev, slot="cam1") == str(dev / "video7")

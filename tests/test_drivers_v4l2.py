@@ -3,6 +3,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 
 from drivers.source import SourceError
@@ -94,3 +96,105 @@ def test_default_synchroniser_follows_the_mode():
     soft = V4L2Source(cams).sync
     assert isinstance(soft, SoftwareSync) and soft.tolerance_ns == 16_666_666
     assert isinstance(V4L2Source(cams, trigger=object()).sync, HardwareSync)
+
+
+class FakeCapture:
+    """Stands in for cv2.VideoCapture on a V4L2 node: it delivers while the node exists (plugged in)
+    and nothing once it is gone, as a UVC camera does when its cable is pulled."""
+
+    opened: list[str] = []
+
+    def __init__(self, node: str):
+        self.node = Path(node)
+        self.props: dict[int, float] = {}
+        self.open = self.node.exists()
+        FakeCapture.opened.append(str(node))
+
+    def isOpened(self) -> bool:
+        return self.open
+
+    def set(self, prop: int, value: float) -> bool:
+        self.props[prop] = value
+        return True
+
+    def get(self, prop: int) -> float:
+        import time
+        if prop == cv2.CAP_PROP_POS_MSEC:
+            return time.monotonic_ns() / 1e6
+        return self.props.get(prop, 0.0)
+
+    def grab(self) -> bool:
+        import time
+        time.sleep(0.01)
+        return self.open and self.node.exists()
+
+    def retrieve(self):
+        h, w = int(self.props[cv2.CAP_PROP_FRAME_HEIGHT]), int(self.props[cv2.CAP_PROP_FRAME_WIDTH])
+        return True, np.zeros((h, w, 3), np.uint8)
+
+    def release(self) -> None:
+        self.open = False
+
+
+def test_a_camera_absent_at_start_is_found_when_plugged_in_and_again_after_a_replug(tmp_path: Path, caplog):
+    """The array starts without cam1; it is plugged in as video7, pulled, and plugged in again as
+    video9: each retry looks it up again by serial, so every node it comes back as is found."""
+    from functools import partial
+
+    from drivers import sysfs
+    from test_drivers_sysfs import add_camera, unplug
+
+    root, dev = tmp_path / "sys", tmp_path / "dev"
+    dev.mkdir()
+
+    def plug(n: int, port: str, serial: str) -> None:
+        add_camera(root, n, port, serial)
+        (dev / f"video{n}").write_bytes(b"")
+
+    plug(0, "1-2.1", "EV0-CAM0")
+    plug(4, "1-2.3", "EV0-CAM2")
+    cams = [V4L2Camera(f"cam{i}", "", width=64, height=48, fps=30.0, capture=FakeCapture,
+                       locate=partial(sysfs.locate, f"serial=EV0-CAM{i}", root, dev, slot=f"cam{i}"))
+            for i in range(3)]
+    src = V4L2Source(cams, wait_for_cameras=True, backoff_initial_s=0.05, backoff_max_s=0.2)
+    with caplog.at_level("WARNING", logger="drivers.v4l2"):
+        src.open()                                  # no error: the daemon goes on without cam1
+    assert caplog.messages == [
+        "camera cam1 missing at start, retrying with back-off: cam1: no V4L2 capture device with "
+        "serial=EV0-CAM1 (found: video0 (1-2.1, serial EV0-CAM0, 0c45:6366), video4 (1-2.3, serial "
+        "EV0-CAM2, 0c45:6366)); plug the camera in, or fix its identity in the config "
+        "(see `udevadm info /dev/videoN`)"]
+    assert list(src.missing()) == ["cam1"]
+
+    def until(cond, timeout_s=3.0):
+        import time
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            fs = src.read(timeout_s=0.5)
+            if fs is not None and cond(fs):
+                return fs
+        raise AssertionError("timed out")
+
+    assert until(lambda fs: fs.missing == ("cam1",)).cameras == ("cam0", "cam1", "cam2")
+    attempts = cams[1].stats.reopen_attempts
+    plug(7, "1-2.2", "EV0-CAM1")
+    until(lambda fs: fs.missing == ())
+    assert cams[1].device == str(dev / "video7") and src.missing() == {}
+    assert cams[1].stats.reopen_attempts > attempts and cams[1].stats.reopened == 1
+    unplug(root, 7)
+    (dev / "video7").unlink()
+    until(lambda fs: fs.missing == ("cam1",))
+    assert cams[1].stats.lost == 1 and "cam1" in src.missing()
+    plug(9, "1-2.2", "EV0-CAM1")
+    until(lambda fs: fs.missing == ())
+    assert cams[1].device == str(dev / "video9") and cams[1].stats.reopened == 2
+    src.close()
+
+
+def test_no_camera_at_all_is_waited_for_not_an_error():
+    src = V4L2Source([V4L2Camera("cam0", "/dev/nonexistent0")], wait_for_cameras=True,
+                     backoff_initial_s=0.01)
+    src.open()
+    assert src.read(timeout_s=0.1) is None
+    assert src.missing() == {"cam0": "camera cam0: /dev/nonexistent0 does not exist; is the camera "
+                                     "plugged in? (`ls -l /dev/easyvis /dev/video*`)"}

@@ -179,3 +179,74 @@ def test_a_frame_set_that_waited_long_gives_way_to_the_next(cfg, clip):
     fast.period_ns = 50_000_000
     fast.frames.put(("old", time.monotonic_ns() - 40_000_000))
     assert fast._next_frameset() == "old" and fast.caught_next == 0
+
+
+def _run_in_thread(p, duration_s):
+    import threading
+
+    t = threading.Thread(target=p.run, kwargs={"duration_s": duration_s})
+    t.start()
+    return t
+
+
+def test_every_view_gone_is_no_views_not_a_frame_rate(cfg, clip):
+    """All five cameras deliver nothing: the fake array's frame sets come empty. None is processed,
+    none is counted as such, the rate is 0 and the stats say for how long no view came."""
+    p = Pipeline(cfg, clip=clip)
+    p.source.stalled = set(p.source.cameras)
+    poses = []
+    p.publisher = type("Capture", (), {"publish_pose": lambda self, m: poses.append(m) or True,
+                                       "publish_view": lambda self, *a: True})()
+    p.run(duration_s=2.0)
+    s = p.status()
+    assert (s.frames_in, s.frames_processed, s.fps, poses) == (0, 0, 0.0, [])
+    assert s.frames_empty >= 25 and s.views_now == 0
+    assert s.missing_now == ["left0", "left1", "left2", "left3", "left4"]
+    assert s.no_views_s is not None and s.no_views_s >= 1.5
+    assert p.stats.line(s.model_dump()).startswith(
+        f"  NO VIEWS for 2 s (cameras left0, left1, left2, left3, left4) | in 0 done 0 empty {s.frames_empty}")
+    assert p.errors == []
+
+
+def test_one_view_vanishes_and_returns(cfg, clip):
+    p = Pipeline(cfg, clip=clip)
+    t = _run_in_thread(p, 4.0)
+    assert p.first_done.wait(10)
+    time.sleep(0.5)
+    p.source.stalled = {"left3"}
+    time.sleep(1.0)
+    gone = p.status()
+    p.source.stalled = set()
+    time.sleep(1.0)
+    back = p.status()
+    t.join()
+    assert (gone.views_now, gone.missing_now, gone.no_views_s) == (4, ["left3"], None)
+    assert gone.views_missing["left3"] >= 10
+    assert (back.views_now, back.missing_now) == (5, [])
+    assert back.frames_processed - gone.frames_processed >= 10      # the loop went on throughout
+    assert p.errors == []
+
+
+def test_the_whole_array_gone_for_3_s_the_pose_resumes_within_1_s(cfg, clip):
+    p = Pipeline(cfg, clip=clip)
+    poses = []
+    p.publisher = type("Capture", (), {
+        "publish_pose": lambda self, m: poses.append((time.monotonic(), m)) or True,
+        "publish_view": lambda self, *a: True})()
+    t = _run_in_thread(p, 7.0)
+    assert p.first_done.wait(10)
+    time.sleep(1.0)
+    p.source.stalled = set(p.source.cameras)
+    gone_at = time.monotonic()
+    time.sleep(3.0)
+    during = p.status()
+    p.source.stalled = set()
+    back_at = time.monotonic()
+    t.join()
+    assert during.views_now == 0 and during.no_views_s >= 2.0 and during.fps == 0.0
+    assert not [m for at, m in poses if gone_at + 0.2 < at < back_at]      # nothing published meanwhile
+    live = [at for at, m in poses if at > back_at and any(not tl.held and tl.keypoints_mm[2] is not None
+                                                        for tl in m.tools)]
+    assert live and live[0] - back_at < 1.0, live[:1]
+    assert p.status().no_views_s is None
+    assert p.errors == []

@@ -2,7 +2,14 @@
 from __future__ import annotations
 
 import json
+import os
+import re
+import resource
+import signal
 import socket
+import subprocess
+import sys
+import time
 import tomllib
 from pathlib import Path
 
@@ -13,7 +20,9 @@ from appliance.cli import main
 from appliance.config import load_config
 from appliance.tomlfile import dumps_toml
 from appliance.tools.record import record, replay_config
-from drivers.replay import ReplaySource
+from drivers.replay import ReplaySource, load_recording
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def free_port() -> int:
@@ -77,10 +86,10 @@ def test_one_second_replays_frame_for_frame(session, config_path):
     replay.close()
     assert [(fs.sequence, [f.capture_ns for f in fs.frames]) for fs in got] == spy.sets[:-1]
     assert [c.name for c in replay.describe()] == [f"left{i}" for i in range(5)]
-    # MJPG at quality 95 of what the array delivered
+    # the array's own JPEGs, stored as they came
     for a, b in zip(got[0].frames, spy.first.frames):
+        assert a.jpeg == b.jpeg
         assert a.image.shape == b.image.shape == (480, 640, 3)
-        assert np.abs(a.image.astype(int) - b.image.astype(int)).mean() < 3.0
     meta = json.loads((rec.directory / "session.json").read_text())
     assert meta["complete"] and meta["frame_sets"] == rec.frame_sets
     assert (meta["config"], meta["calibration"]) == ("box.toml", "calibration.toml")
@@ -95,7 +104,7 @@ def test_the_config_and_calibration_used_are_there(session, config_path):
     rig = load_rig(rec.directory / "calibration.toml")      # the simulator's rig, written out
     exact = sim_rig(["left"])
     assert rig.names == exact.names and np.allclose(rig.P, exact.P)
-    assert rec.files == ["box.toml", "calibration.toml", *(f"left{i}.avi" for i in range(5)), "replay.toml",
+    assert rec.files == ["box.toml", "calibration.toml", *(f"left{i}.mjpeg" for i in range(5)), "replay.toml",
                          "session.json", "timestamps.csv"]
 
 
@@ -138,3 +147,141 @@ def test_command_prints_what_it_wrote_and_refuses_an_existing_session(tmp_path, 
     assert f"session {out} already exists" in capsys.readouterr().err
     assert main(["record", "--config", str(config_path), "--out", str(tmp_path / "s3")]) == 2
     assert "give --duration S or --frames N" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- a recorder killed, stopped, out of disk
+
+def _recorder(config_path: Path, out: Path, *args: str, preexec=None) -> subprocess.Popen:
+    from appliance.sim.clip import render_clip
+
+    render_clip(load_config(config_path))      # the clip cache: the recorder starts in a second
+    return subprocess.Popen([sys.executable, "-m", "appliance.cli", "record", "--config", str(config_path),
+                             "--out", str(out), *args], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, preexec_fn=preexec)
+
+
+def _wait_for_sets(out: Path, n: int, proc: subprocess.Popen, timeout_s: float = 60.0) -> int:
+    """Until session.json (rewritten every second as it records) lists n frame sets."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and proc.poll() is None:
+        try:
+            have = json.loads((out / "session.json").read_text())["frame_sets"]
+        except (OSError, ValueError):
+            have = 0
+        if have >= n:
+            return have
+        time.sleep(0.1)
+    raise AssertionError(f"no {n} frame sets in {out} (exit {proc.poll()}): {proc.stderr.read() if proc.poll() is not None else ''}")
+
+
+def _replay_all(out: Path) -> list:
+    src = ReplaySource(out, realtime=False)
+    src.open()
+    sets = list(src)
+    src.close()
+    assert sets and all(f.image is not None and f.image.shape == (480, 640, 3)
+                        for fs in sets for f in fs.frames if f is not None)
+    return sets
+
+
+@pytest.mark.slow
+def test_kill_9_mid_recording_loses_at_most_the_last_second(tmp_path, config_path):
+    out = tmp_path / "killed"
+    proc = _recorder(config_path, out, "--duration", "60")
+    try:
+        _wait_for_sets(out, 40, proc)
+        time.sleep(0.7)
+    finally:
+        killed_ns = time.monotonic_ns()
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate(timeout=20)
+    assert proc.returncode == -signal.SIGKILL
+    meta = json.loads((out / "session.json").read_text())
+    assert meta["complete"] is False and meta["frame_sets"] >= 40
+    assert not (out / "session.json.tmp").exists()
+    rec = load_recording(out)
+    # rows go to disk before the session.json that counts them: never fewer, at most one second more
+    assert meta["frame_sets"] <= len(rec.sets) <= meta["frame_sets"] + 35
+    sets = _replay_all(out)
+    assert len(sets) == len(rec.sets)
+    # the fake array stamps frames with this machine's monotonic clock: the last set kept was taken
+    # at most a checkpoint (1 s) and the writer's queue before the kill
+    assert killed_ns - sets[-1].capture_ns < 1.6e9, (killed_ns - sets[-1].capture_ns) / 1e9
+    assert (out / "replay.toml").is_file()      # written at the start, not at the end
+
+
+@pytest.mark.slow
+def test_sigterm_closes_the_recording_cleanly(tmp_path, config_path):
+    out = tmp_path / "stopped"
+    proc = _recorder(config_path, out, "--duration", "60")
+    try:
+        _wait_for_sets(out, 30, proc)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=30)
+    assert proc.returncode == 0, stderr
+    assert "Traceback" not in stderr
+    meta = json.loads((out / "session.json").read_text())
+    assert meta["complete"] is True and meta["stopped"] == "stopped by SIGTERM"
+    n = meta["frame_sets"]
+    assert stdout.startswith(f"wrote {out}: {n} frame sets over ")
+    assert "  note: stopped by SIGTERM\n" in stdout
+    assert len(_replay_all(out)) == n
+
+
+def _full_disk_line(out: Path, limit: str) -> re.Pattern:
+    return re.compile(
+        rf"appliance: error: record: stopped: writing (left[0-4]\.mjpeg|timestamps\.csv|session\.json) {limit}; "
+        rf"(\d+) frame sets \(\d+\.\d s\) are kept and replay: appliance run --config "
+        rf"{re.escape(str(out / 'replay.toml'))}\. Free space there, or record to another disk with --out\n")
+
+
+def _check_cut_session(out: Path, stderr: str, line: re.Pattern) -> None:
+    m = line.fullmatch(stderr)
+    assert m, stderr
+    assert not (out / "session.json.tmp").exists()
+    meta = json.loads((out / "session.json").read_text())
+    assert meta["complete"] is False and meta["frame_sets"] == int(m.group(2)) > 0
+    assert len(_replay_all(out)) >= meta["frame_sets"]
+
+
+@pytest.mark.slow
+def test_a_full_disk_stops_with_one_line_and_keeps_the_session(tmp_path, config_path):
+    """ENOSPC for real: a 6 MB tmpfs (about 2 s of five 640x480 views)."""
+    small = tmp_path / "small"
+    small.mkdir()
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=6m", "tmpfs", str(small)],
+                                           capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a tmpfs here (needs root); test_a_file_size_limit_... covers EFBIG")
+    try:
+        out = small / "session"
+        proc = _recorder(config_path, out, "--duration", "60", "--reserve-mb", "0")
+        _, stderr = proc.communicate(timeout=60)
+        assert proc.returncode == 2
+        _check_cut_session(out, stderr, _full_disk_line(out, re.escape(f"filled the disk holding {out} "
+                                                                        f"(No space left on device)")))
+        # free space is looked at before the start: 2 s of five cameras do not fit in what is left
+        proc = _recorder(config_path, small / "again", "--duration", "2")
+        _, stderr = proc.communicate(timeout=60)
+        assert proc.returncode == 2
+        assert re.fullmatch(rf"appliance: error: record: the disk holding {re.escape(str(small / 'again'))} has "
+                            rf"\d+ MB free; 2 s of 5 cameras take about 18 MB and 200 MB are kept free "
+                            rf"\(--reserve-mb\)\. Free space there, record to another disk with --out, or "
+                            rf"record less\n", stderr), stderr
+        assert not (small / "again").exists()
+    finally:
+        subprocess.run(["umount", str(small)], check=False)
+
+
+@pytest.mark.slow
+def test_a_file_size_limit_stops_with_one_line_and_keeps_the_session(tmp_path, config_path):
+    """EFBIG through RLIMIT_FSIZE (`ulimit -f`), for where no tmpfs can be mounted."""
+    out = tmp_path / "limited"
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (3_000_000, 3_000_000))
+
+    proc = _recorder(config_path, out, "--duration", "60", "--reserve-mb", "0", preexec=limit)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 2
+    _check_cut_session(out, stderr, _full_disk_line(out, re.escape("reached the file-size limit (File too large)")))

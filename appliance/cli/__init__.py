@@ -24,9 +24,13 @@ def _config(args):
 
 
 def cmd_run(args) -> int:
+    from appliance.errors import ConfigError, StartError
     from appliance.service.daemon import run
 
-    cfg = load_config(args.config)
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:      # exit 78: the unit does not restart on a config error
+        raise StartError(str(exc)) from None
     if args.oracle:
         cfg = cfg.model_copy(update={"detector": cfg.detector.model_copy(update={"type": "oracle"})})
     return run(cfg, duration_s=args.duration, quiet=args.quiet, publish=not args.no_publish)

@@ -9,7 +9,7 @@ from appliance.cli.common import with_config
 from appliance.config import DEFAULT_CONFIG, load_config
 from appliance.errors import ApplianceError
 from appliance.tools.doctor import diagnose, exit_code, format_table, summary
-from appliance.tools.record import record
+from appliance.tools.record import RESERVE_MB, record
 from appliance.tools.watch import daemon_endpoints, parse_control, watch
 
 
@@ -73,7 +73,8 @@ def cmd_watch(args) -> int:
 def cmd_record(args) -> int:
     cfg = load_config(args.config)
     config_path = Path(args.config) if args.config else DEFAULT_CONFIG
-    r = record(cfg, config_path, args.out, args.duration, args.frames, args.overwrite)
+    r = record(cfg, config_path, args.out, args.duration, args.frames, args.overwrite,
+               reserve_mb=args.reserve_mb)
     per = ", ".join(f"{k} {v}" for k, v in r.frames.items())
     rate = (r.frame_sets - 1) / r.seconds if r.seconds > 0 else 0.0
     print(f"wrote {r.directory}: {r.frame_sets} frame sets over {r.seconds:.2f} s ({rate:.1f} /s); "
@@ -95,4 +96,7 @@ def register_record(sub) -> None:
     p.add_argument("--duration", type=float, default=None, help="seconds of capture to record")
     p.add_argument("--frames", type=int, default=None, help="stop after this many frame sets")
     p.add_argument("--overwrite", action="store_true", help="replace a session already in --out")
+    p.add_argument("--reserve-mb", type=float, default=RESERVE_MB,
+                   help=f"MB kept free on the disk: no start without it (and about what the recording "
+                        f"takes), a stop when it is reached; 0: no checks (default {RESERVE_MB:g})")
     p.set_defaults(func=cmd_record)

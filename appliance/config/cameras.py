@@ -29,6 +29,9 @@ class FakeSource(Strict):
     drop_rate: float = Field(0.0, ge=0, le=1, description=(
         "fraction of frames each camera drops at random, to test missing views; 0: none"))
     seed: int = Field(0, description="seed of the jitter and drops, so a test run repeats")
+    stalled_file: str = Field("", description=(
+        "a file naming cameras (one a line) that deliver nothing while listed, read again when it "
+        "changes: views that vanish and come back, for fault tests and bench/chaos_soak.py"))
 
 
 class UsbArray(Strict):
@@ -78,6 +81,9 @@ class V4L2Source(Strict):
         "of a 30 fps frame interval"))
     sysfs_root: str = Field("/sys", description=(
         "where sysfs is mounted, read to match cameras to slots; changed only by tests"))
+    reopen_max_s: float = Field(5.0, gt=0, le=300, description=(
+        "longest wait between two tries to open a camera that is missing or was lost (the wait "
+        "starts at 0.5 s and doubles); each try looks the camera up again by serial or port"))
 
 
 class ReplaySource(Strict):

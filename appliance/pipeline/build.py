@@ -5,7 +5,7 @@ from appliance.config import ApplianceConfig
 from appliance.detect.guided import GuidedStage
 from appliance.detect.model import Detector
 from appliance.detect.stage import DetectStage, ModelStage
-from appliance.errors import ConfigError
+from appliance.errors import CalibrationError, ConfigError
 from appliance.geometry.rig import Rig, load_rig
 from appliance.sim.clip import Clip, render_clip
 from appliance.sim.oracle import OracleStage
@@ -19,8 +19,9 @@ def build_rig(cfg: ApplianceConfig) -> Rig:
     return sim_rig(cfg.sim.arrays, cfg.sim.width, cfg.sim.height, cfg.sim.fov_deg)
 
 
-def build_source(cfg: ApplianceConfig, clip: Clip | None = None, realtime: bool = True):
-    """The camera source of the config (drivers/), and the clip for the fake one."""
+def build_source(cfg: ApplianceConfig, clip: Clip | None = None, realtime: bool = True, strict: bool = False):
+    """The camera source of the config (drivers/), and the clip for the fake one. strict: every
+    V4L2 camera must be there at open (see build_v4l2)."""
     kind = cfg.source.type
     if kind == "fake":
         from drivers.fake import FakeTrocarArray
@@ -31,7 +32,8 @@ def build_source(cfg: ApplianceConfig, clip: Clip | None = None, realtime: bool 
                               clock_offset_ns={k: int(v * 1e6) for k, v in f.clock_offset_ms.items()},
                               jitter_ns=int(f.jitter_ms * 1e6), drop_rate=f.drop_rate, seed=f.seed,
                               realtime=realtime, size=(cfg.sim.width, cfg.sim.height),
-                              bounce=f.replay == "bounce")
+                              bounce=f.replay == "bounce",
+                              stalled_file=cfg.resolve(f.stalled_file) if f.stalled_file else "")
         return src, clip
     if kind == "replay":
         from drivers.replay import ReplaySource
@@ -41,36 +43,71 @@ def build_source(cfg: ApplianceConfig, clip: Clip | None = None, realtime: bool 
         r = cfg.source.replay
         return ReplaySource(cfg.resolve(r.path), realtime=r.realtime and realtime, loop=r.loop), None
     if kind == "v4l2":
-        return build_v4l2(cfg), None
+        return build_v4l2(cfg, strict), None
     raise ConfigError(f"source.type: {kind!r} not supported")
 
 
-def build_v4l2(cfg: ApplianceConfig):
+def build_v4l2(cfg: ApplianceConfig, strict: bool = False):
+    """The V4L2 array. Each camera named by serial or USB port is looked up in sysfs on every
+    (re)open, so it is found under whatever /dev/videoN it comes back as. strict: every camera
+    must be there at open() (`appliance record`); otherwise the missing ones are reported and
+    retried with back-off while the others run (the daemon must outlive an unplugged camera)."""
+    from functools import partial
+
     from drivers import sysfs
+    from drivers.source import SourceError
     from drivers.v4l2 import V4L2Camera, V4L2Source
 
     v = cfg.source.v4l2
     if not v.cameras:
         raise ConfigError("source.v4l2.cameras: empty; list each camera with a name and its serial "
                           "or USB port (see `appliance doctor`, which lists what is plugged in)")
-    devices = sysfs.list_video_devices(root=v.sysfs_root)
-    wanted = {}
-    for c in v.cameras:
-        if c.device:
-            continue
-        wanted[c.name] = f"serial={c.serial}" if c.serial else f"port={c.port}"
-    slots = sysfs.assign_slots(devices, {"array": wanted}) if wanted else {"array": {}}
+    wanted = {c.name: f"serial={c.serial}" if c.serial else f"port={c.port}"
+              for c in v.cameras if not c.device}
+    try:
+        for spec in wanted.values():
+            sysfs.parse_identity(spec)
+    except SourceError as exc:
+        raise ConfigError(f"source.v4l2.cameras: {exc}") from None
+    # Two slots with one identity is a config error, whatever is plugged in now.
+    seen: dict[str, str] = {}
+    for name, spec in wanted.items():
+        if spec in seen:
+            raise ConfigError(f"source.v4l2.cameras: {name} and {seen[spec]} both have {spec}; give each "
+                              f"camera its own serial, or port= where serials repeat")
+        seen[spec] = name
     cams = []
     for c in v.cameras:
-        node = c.device or slots["array"][c.name].node
-        cams.append(V4L2Camera(c.name, node, width=v.width, height=v.height, fps=v.fps, fourcc=v.fourcc,
-                               exposure_us=v.exposure, gain=v.gain, serial=c.serial))
+        locate = None if c.device else partial(sysfs.locate, wanted[c.name], root=v.sysfs_root, slot=c.name)
+        cams.append(V4L2Camera(c.name, c.device or wanted[c.name], width=v.width, height=v.height, fps=v.fps,
+                               fourcc=v.fourcc, exposure_us=v.exposure, gain=v.gain, serial=c.serial,
+                               locate=locate))
     sync = None
     if v.sync == "software":
         from drivers.sync import SoftwareSync
 
         sync = SoftwareSync([c.name for c in v.cameras], int(v.sync_tolerance_ms * 1e6))
-    return V4L2Source(cams, sync=sync)
+    return V4L2Source(cams, sync=sync, require_all=strict, wait_for_cameras=not strict,
+                      backoff_max_s=v.reopen_max_s)
+
+
+def check_rig(cfg: ApplianceConfig, rig: Rig, cameras: list[str]) -> None:
+    """CalibrationError unless the rig names the source's cameras in the source's order: view v of a
+    frame set is triangulated through the rig's camera v, so any other rig gives wrong 3D, silently."""
+    if rig.names == list(cameras):
+        return
+    where = (f"calibration file {cfg.resolve(cfg.calibration.file)}" if cfg.calibration.file
+             else "the simulator's rig (calibration.file is empty)")
+    source = f"the source (source.type = \"{cfg.source.type}\")"
+    if sorted(rig.names) == sorted(cameras):
+        raise CalibrationError(f"{where} lists the cameras as {', '.join(rig.names)}; {source} delivers them as "
+                               f"{', '.join(cameras)}. List the cameras in the config in the rig's order")
+    fix = ("rename the cameras in [[source.v4l2.cameras]] to the rig's names, or calibrate these cameras "
+           "with `appliance calibrate`" if cfg.source.type == "v4l2" else
+           "set calibration.file to the calibration these cameras were taken with (a recorded session "
+           "carries its own), or calibrate them with `appliance calibrate`")
+    raise CalibrationError(f"{where} names the cameras {', '.join(rig.names)}; {source} has "
+                           f"{', '.join(cameras)}. The 3D would be wrong: {fix}")
 
 
 def build_detector(cfg: ApplianceConfig, clip: Clip | None = None, rig: Rig | None = None) -> DetectStage:

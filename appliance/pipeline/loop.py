@@ -26,7 +26,7 @@ from appliance.config import ApplianceConfig
 from appliance.publish.messages import pose_message
 from appliance.reconstruct.reconstructor import Reconstruction, Reconstructor
 from appliance.render.novel import NovelViews, load_background
-from appliance.pipeline.build import build_detector, build_rig, build_source
+from appliance.pipeline.build import build_detector, build_rig, build_source, check_rig
 from appliance.publish.schema import FrameMeta, StatsMessage
 from appliance.pipeline.stats import Degrader, LoopStats
 from appliance.reconstruct.track import Tracker
@@ -52,6 +52,10 @@ class Mailbox:
             self._cv.notify()
             return replaced
 
+    @property
+    def pending(self) -> bool:
+        return self._item is not None
+
     def get(self, timeout: float):
         with self._cv:
             if self._item is None:
@@ -74,6 +78,7 @@ class Pipeline:
         if source is None:
             source, clip = build_source(cfg, clip, realtime=realtime)
         self.source, self.clip = source, clip
+        check_rig(cfg, self.rig, [c.name for c in source.describe()])    # else silently wrong 3D
         self.detector = build_detector(cfg, clip, self.rig)
         self.reconstruct = Reconstructor.from_config(self.rig, cfg)
         self.tracker = Tracker.from_config(cfg)
@@ -92,6 +97,9 @@ class Pipeline:
         self.period_ns = 0              # the median time between frame sets arriving
         self.caught_next = 0            # times the main thread waited for the next frame set
         self.realtime = realtime        # False (a replay as fast as it decodes): never wait for one
+        self.acquire_alive = 0.0        # monotonic s the acquire thread last came back from the source
+        self.source_done = threading.Event()     # a replay came to its end
+        self._rendering = False
 
     # -- acquire ---------------------------------------------------------------
     def _acquire(self) -> None:
@@ -102,14 +110,18 @@ class Pipeline:
                 self._fault("acquire", exc)
                 time.sleep(0.2)
                 continue
+            self.acquire_alive = time.monotonic()
             if fs is None:
                 if getattr(self.source, "finished", False):
-                    self.stop.set()
+                    self.source_done.set()      # the loop stops once the last frame set is through
+                    return
                 continue
             # acquire = capture -> frame set in hand (sync, transfer; decode too for sources that
             # deliver pixels), not the wait. MJPEG frames decode in step(), only if not dropped.
-            self.stats.time("acquire", (time.monotonic_ns() - fs.capture_ns) / 1e6)
             self.stats.arrived(fs.missing)
+            if len(fs.missing) == len(fs.cameras):
+                continue        # no view: nothing to detect, and not a frame set processed
+            self.stats.time("acquire", (time.monotonic_ns() - fs.capture_ns) / 1e6)
             now = time.monotonic_ns()
             if self._arrived_ns:
                 self._gaps.append(now - self._arrived_ns)
@@ -148,10 +160,13 @@ class Pipeline:
             item = self.scenes.get(timeout=0.5)
             if item is None:
                 continue
+            self._rendering = True
             try:
                 self._render_one(item)
             except Exception as exc:
                 self._fault("render", exc)
+            finally:
+                self._rendering = False
 
     def _render_one(self, item: Processed) -> None:
         level = self.degrader.level
@@ -217,6 +232,14 @@ class Pipeline:
                     fs = newer[0]
         return fs
 
+    def _drain_render(self, timeout_s: float = 10.0) -> None:
+        """At the end of a replay: let the render thread finish the last scene before stopping."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end and self.novel is None and not self.stop.is_set():
+            time.sleep(0.01)        # the render context is still being made
+        while time.monotonic() < end and (self.scenes.pending or self._rendering):
+            time.sleep(0.01)
+
     # -- the loop ----------------------------------------------------------------
     def run(self, duration_s: float | None = None, on_second=None) -> None:
         """Run until ``stop`` is set or ``duration_s`` passes; on_second(stats) once a second."""
@@ -232,6 +255,9 @@ class Pipeline:
         try:
             while not self.stop.is_set() and (end is None or time.monotonic() < end):
                 fs = self._next_frameset()
+                if fs is None and self.source_done.is_set():
+                    self._drain_render()
+                    break
                 if fs is not None:
                     try:
                         done = self.step(fs)

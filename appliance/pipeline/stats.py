@@ -13,6 +13,10 @@ import numpy as np
 
 # decode: JPEG (MJPEG) frames that reach the loop still encoded; 0 for sources that deliver pixels
 STAGES = ("acquire", "decode", "detect", "reconstruct", "render", "publish")
+# no frame set for this long: every view counts as gone (a V4L2 array with no camera open
+# delivers nothing at all, not empty frame sets)
+NO_FRAMES_S = 1.0
+RATE_WINDOW_S = 2.0             # fps counts the frame sets processed over this
 
 
 class Ring:
@@ -39,10 +43,15 @@ class LoopStats:
         self.bpe = Ring(120)
         self.frames_in = self.processed = self.dropped = self.misses = self.published = 0
         self.views_missing = {c: 0 for c in cameras}
+        self.cameras = tuple(cameras)
+        self.empty = 0                  # frame sets with no view at all: not processed
+        self.missing_now: tuple[str, ...] = self.cameras    # in the newest frame set
+        self.last_arrival = 0.0         # monotonic s of the newest frame set, 0 before the first
+        self.no_views_since = time.monotonic()   # since when no view came (None while views come)
         self.warmup = warmup
         self.level = 0
         self.note = ""
-        self._rate_mark = (time.monotonic(), 0)
+        self._done: collections.deque[float] = collections.deque(maxlen=4096)   # when, for the rate
         self.fps = 0.0
 
     def time(self, stage: str, ms: float) -> None:
@@ -51,11 +60,32 @@ class LoopStats:
                 self.stage[stage].add(ms)
 
     def arrived(self, missing) -> None:
-        """A frame set came in; ``missing``: the cameras it lacks."""
+        """A frame set came in; ``missing``: the cameras it lacks (all of them: an empty set,
+        counted apart and not processed)."""
+        now = time.monotonic()
         with self.lock:
-            self.frames_in += 1
+            missing = tuple(missing)
+            if len(missing) >= len(self.cameras):
+                self.empty += 1
+                if self.no_views_since is None:
+                    self.no_views_since = now
+            else:
+                self.frames_in += 1
+                self.no_views_since = None
+                self.last_arrival = now
+            self.missing_now = missing
             for cam in missing:
                 self.views_missing[cam] = self.views_missing.get(cam, 0) + 1
+
+    def views_gone_s(self, now: float | None = None) -> float | None:
+        """How long no view has come (empty frame sets, or none at all for NO_FRAMES_S); None
+        while views come."""
+        now = time.monotonic() if now is None else now
+        with self.lock:
+            if self.no_views_since is None and now - self.last_arrival > NO_FRAMES_S:
+                self.no_views_since = self.last_arrival or now
+                self.missing_now = self.cameras
+            return None if self.no_views_since is None else now - self.no_views_since
 
     def drop(self) -> None:
         """A frame set was replaced unread (a stage was still busy with the one before)."""
@@ -65,17 +95,20 @@ class LoopStats:
     def frame_done(self, latency_ms: float, bpe_px: float, over_budget: bool) -> None:
         with self.lock:
             self.processed += 1
+            self._done.append(time.monotonic())
             if self.processed > self.warmup:
                 self.latency.add(latency_ms)
                 self.misses += int(over_budget)
             self.bpe.add(bpe_px)
 
     def tick_rate(self) -> float:
-        now, n = time.monotonic(), self.processed
-        t, n0 = self._rate_mark
-        if now - t > 0.5:
-            self.fps = (n - n0) / (now - t)
-            self._rate_mark = (now, n)
+        """Frame sets processed a second over the last RATE_WINDOW_S: a rate of now, not an
+        average back to whenever it was last asked (0 a moment after every view is gone)."""
+        now = time.monotonic()
+        window = min(RATE_WINDOW_S, now - self.t0)
+        with self.lock:
+            n = sum(1 for t in self._done if t > now - window)
+        self.fps = n / window if window > 0 else 0.0
         return self.fps
 
     def snapshot(self, box: str, provider: str = "") -> dict:
@@ -85,18 +118,28 @@ class LoopStats:
                 return {"median_ms": round(m, 2), "p99_ms": round(p, 2)}
 
             bpe = self.bpe.summary()[0]
+        gone_s = self.views_gone_s()
+        fps = self.tick_rate()
+        with self.lock:
             return {"box": box, "uptime_s": round(time.monotonic() - self.t0, 1),
                     "frames_in": self.frames_in, "frames_processed": self.processed,
                     "frames_dropped": self.dropped, "deadline_misses": self.misses,
-                    "degrade_level": self.level, "fps": round(self.tick_rate(), 2),
+                    "degrade_level": self.level, "fps": round(fps, 2),
                     "latency": ms(self.latency), "stages": {s: ms(r) for s, r in self.stage.items()},
                     "bpe_px": None if bpe != bpe else round(bpe, 3),
-                    "views_missing": dict(self.views_missing), "provider": provider, "note": self.note}
+                    "views_missing": dict(self.views_missing), "provider": provider, "note": self.note,
+                    "frames_empty": self.empty,
+                    "views_now": len(self.cameras) - len(self.missing_now),
+                    "missing_now": list(self.missing_now),
+                    "no_views_s": None if gone_s is None else round(gone_s, 1)}
 
     def line(self, snap: dict) -> str:
         st = " ".join(f"{k}={v['median_ms']:.1f}/{v['p99_ms']:.1f}" for k, v in snap["stages"].items())
         bpe = "-" if snap["bpe_px"] is None else f"{snap['bpe_px']:.2f}px"
         miss = sum(snap["views_missing"].values())
+        if snap.get("no_views_s") is not None:
+            return (f"  NO VIEWS for {snap['no_views_s']:.0f} s (cameras {', '.join(snap['missing_now'])}) | "
+                    f"in {snap['frames_in']} done {snap['frames_processed']} empty {snap.get('frames_empty', 0)}")
         passes = snap.get("detector_passes") or {}
         guided = (f" (full {passes.get('full', 0)} windows {passes['windows']})"
                   if passes.get("windows") else "")

@@ -85,6 +85,10 @@ class StatsMessage(_Msg):
     # detect passes since start: "full" (every view whole), "windows" (tracker-guided)
     detector_passes: dict[str, int] = {}
     note: str = ""
+    frames_empty: int = 0                    # frame sets with no view at all (not processed)
+    views_now: int | None = None             # views in the newest frame set (0: none came)
+    missing_now: list[str] = []              # cameras missing from it
+    no_views_s: float | None = None          # how long no view has come; None while views come
 
 
 class ControlMessage(_Msg):

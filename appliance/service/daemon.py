@@ -4,6 +4,14 @@ systemd protocol: STATUS= while starting, READY=1 once the first frame set has
 gone all the way through, WATCHDOG=1 only while frame sets keep flowing (a
 stalled pipeline stops the pings and systemd restarts the service), STATUS=
 with the live rate once a second, STOPPING=1 on SIGTERM/SIGINT, then a clean exit.
+
+Cameras that are missing (at start or later) are not a reason to stop: the loop runs on
+the views there are, STATUS= and the stats name the missing ones, the V4L2 source keeps
+looking for them. With no view at all nothing is processed; the watchdog is still fed
+while the acquire thread keeps coming back from the source (the daemon is alive and
+waiting; a restart would not bring a camera back), and READY=1 comes after
+READY_WITHOUT_VIEWS_S so that systemd does not time the start out. A config or
+calibration that cannot work exits 78 (EX_CONFIG), which the unit does not restart on.
 """
 from __future__ import annotations
 
@@ -18,6 +26,40 @@ from appliance.logs import setup_logging
 from appliance.service.notify import Notifier, Watchdog
 
 log = logging.getLogger("appliance.service.daemon")
+
+READY_WITHOUT_VIEWS_S = 3.0     # the loop has run this long with no view: ready, and says so
+ACQUIRE_ALIVE_S = 2.0           # the acquire thread came back from the source within this: alive
+
+
+def status_line(snap: dict, n_views: int) -> str:
+    """STATUS= text: the rate, the views there and missing, latency, level, drops."""
+    if snap.get("no_views_s") is not None:
+        return (f"NO VIEWS for {snap['no_views_s']:.0f} s: cameras {', '.join(snap['missing_now'])} "
+                f"missing; waiting for them (journal: why)")
+    views = ""
+    if snap.get("missing_now"):
+        views = f", {snap['views_now']}/{n_views} views ({', '.join(snap['missing_now'])} missing)"
+    return (f"{snap['fps']:.1f} frame sets/s{views}, latency {snap['latency']['median_ms']:.0f} ms, "
+            f"L{snap['degrade_level']}, dropped {snap['frames_dropped']}")
+
+
+class ViewLog:
+    """Journal lines when cameras go missing from the frame sets and come back: a camera is
+    reported gone after two stats ticks in a row without it (a single dropped frame is not news)."""
+
+    def __init__(self):
+        self.seen_missing: set[str] = set()
+        self.reported: set[str] = set()
+
+    def update(self, missing_now) -> None:
+        now = set(missing_now)
+        for cam in sorted((now & self.seen_missing) - self.reported):
+            log.warning("camera %s missing from the frame sets", cam, extra={"CAMERA": cam})
+            self.reported.add(cam)
+        for cam in sorted(self.reported - now):
+            log.info("camera %s back in the frame sets", cam, extra={"CAMERA": cam})
+            self.reported.discard(cam)
+        self.seen_missing = now
 
 
 def limit_malloc_arenas(n: int = 2) -> None:
@@ -45,7 +87,15 @@ def run(cfg: ApplianceConfig, duration_s: float | None = None, quiet: bool = Fal
     if cfg.source.type == "fake":
         notifier.status("starting: rendering the simulated box (cached after the first start)")
         clip = render_clip(cfg, progress=lambda m: notifier.status(f"starting: {m}"))
-    pipeline = Pipeline(cfg, clip=clip)
+    from drivers.source import SourceError
+
+    from appliance.errors import CalibrationError, ConfigError, StartError
+
+    try:
+        pipeline = Pipeline(cfg, clip=clip)
+    except (ConfigError, CalibrationError, SourceError) as exc:
+        notifier.status(f"not started: {str(exc).splitlines()[0][:200]}")
+        raise StartError(str(exc)) from None
     publisher = None
     if publish:
         from appliance.publish.publisher import Publisher
@@ -59,19 +109,26 @@ def run(cfg: ApplianceConfig, duration_s: float | None = None, quiet: bool = Fal
 
     old = {s: signal.signal(s, _stop) for s in (signal.SIGTERM, signal.SIGINT)}
     state = {"ready": False, "processed": 0}
+    views = ViewLog()
 
     def on_second(stats):
         snap = stats.model_dump()
         if publisher is not None:
             publisher.publish_stats(stats)
+        gone_s = snap.get("no_views_s")
         if pipeline.first_done.is_set() and not state["ready"]:
             notifier.ready(f"running: {snap['fps']:.1f} frame sets/s")
             state["ready"] = True
-        if snap["frames_processed"] > state["processed"]:  # frames flow: keep the watchdog fed
+        elif not state["ready"] and gone_s is not None and gone_s >= READY_WITHOUT_VIEWS_S:
+            notifier.ready(status_line(snap, len(pipeline.rig)))
+            state["ready"] = True
+        flowing = snap["frames_processed"] > state["processed"]
+        waiting = gone_s is not None and time.monotonic() - pipeline.acquire_alive < ACQUIRE_ALIVE_S
+        if flowing or waiting:      # frames flow, or the source answers without any: keep the watchdog fed
             watchdog.maybe_ping()
         state["processed"] = snap["frames_processed"]
-        notifier.status(f"{snap['fps']:.1f} frame sets/s, latency {snap['latency']['median_ms']:.0f} ms, "
-                        f"L{snap['degrade_level']}, dropped {snap['frames_dropped']}")
+        views.update(snap.get("missing_now") or ())
+        notifier.status(status_line(snap, len(pipeline.rig)))
         if not quiet:
             print(pipeline.stats.line(snap), flush=True)
 
