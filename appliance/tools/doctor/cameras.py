@@ -40,6 +40,7 @@ def _cameras(cfg: ApplianceConfig, source, clip, frames: int):
             source, clip = build_source(cfg, clip)
             if kind == "v4l2":
                 source.require_all = False   # open what there is, so each camera is reported
+                source.wait_for_cameras = False  # ... and with none there, say so now (the daemon waits)
     except (ApplianceError, SourceError) as exc:
         fix = ("record a session with `appliance record --out DIR` and set source.replay.path to it"
                if kind == "replay" else "fix the [source] section of the config")
