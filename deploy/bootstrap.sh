@@ -6,8 +6,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+# chromium + chromium-driver: the display's kiosk browser, and what its tests drive (selenium).
 APT_PACKAGES=(libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libsystemd-dev pkg-config
-              libusb-1.0-0 gcc python3-dev python3-venv systemd)
+              libusb-1.0-0 gcc python3-dev python3-venv systemd chromium chromium-driver)
 VENV=${VENV:-.venv}
 PY=${PYTHON:-python3}
 TRAIN=0

@@ -114,6 +114,17 @@ else
   sed "s#/opt/easyvis#$PREFIX#g" "$SRC/deploy/easyvis-appliance.service" > "$UNIT"
   chmod 0644 "$UNIT"
 fi
+# The operating-room display's gateway: installed, not enabled (a box may have no monitor).
+DISPLAY_UNIT=/etc/systemd/system/easyvis-display.service
+say "display unit: $DISPLAY_UNIT (enable it with: systemctl enable --now easyvis-display.service)"
+if [[ "$PREFIX" == /opt/easyvis ]]; then
+  run install -D -m 0644 "$SRC/deploy/easyvis-display.service" "$DISPLAY_UNIT"
+elif ((DRY)); then
+  printf "+ sed 's#/opt/easyvis#%s#g' %q > %q\n" "$PREFIX" "$SRC/deploy/easyvis-display.service" "$DISPLAY_UNIT"
+else
+  sed "s#/opt/easyvis#$PREFIX#g" "$SRC/deploy/easyvis-display.service" > "$DISPLAY_UNIT"
+  chmod 0644 "$DISPLAY_UNIT"
+fi
 if [[ -d /run/systemd/system ]]; then
   run systemctl daemon-reload
   if ((ENABLE)); then

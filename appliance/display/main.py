@@ -16,7 +16,7 @@ from appliance.display.hub import client_of
 from appliance.display.orbit import Orbit
 from appliance.display.server import Gateway, tls_context
 from appliance.errors import ConfigError
-from appliance.service.notify import Notifier
+from appliance.service.notify import Notifier, Watchdog
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +75,8 @@ async def serve(cfg: ApplianceConfig, gw: Gateway, host: str, port: int, duratio
         log.warning("display: serving %s:%d without TLS: tokens and frames cross the network in clear; "
                     "set display.tls_certificate and tls_private_key", host, bound)
     notifier.ready(f"serving {url}")
+    watchdog = Watchdog(notifier)
+    pets = loop.create_task(_pet(watchdog, gw)) if watchdog.enabled else None
     try:
         if duration:
             try:
@@ -85,8 +87,19 @@ async def serve(cfg: ApplianceConfig, gw: Gateway, host: str, port: int, duratio
             await stop.wait()
     finally:
         notifier.stopping("stopping")
+        if pets is not None:
+            pets.cancel()
         await runner.cleanup()
         notifier.close()
+
+
+async def _pet(watchdog: Watchdog, gw: Gateway) -> None:
+    """WATCHDOG=1 from the event loop itself: a loop that stops turning stops the pings."""
+    while True:
+        watchdog.maybe_ping()
+        watchdog.notifier.status(f"{len(gw.clients)} browser(s); Zenoh {'connected' if gw.hub.connected else 'waiting'}; "
+                                 f"boxes alive: {', '.join(b.name for b in gw.hub.boxes.values() if b.alive) or 'none'}")
+        await asyncio.sleep(1.0)
 
 
 def run(cfg: ApplianceConfig, endpoints: list[str] | None = None, host: str | None = None,
