@@ -33,6 +33,11 @@ class DeviceError(ApplianceError):
     """A camera or USB device is missing or misbehaving."""
 
 
+class ControlRefused(ApplianceError):
+    """A control message that is valid on the wire but cannot be applied (out of the box, too
+    many viewpoints, a camera that cannot be built); the message says which and why."""
+
+
 class StartError(ApplianceError):
     """``appliance run`` cannot start with this config or calibration. A restart cannot fix that,
     so it exits 78 (EX_CONFIG), which the unit does not restart on (RestartPreventExitStatus=)."""

@@ -13,6 +13,8 @@ import logging
 import os
 import re
 import sys
+import threading
+import time
 from typing import Callable, TextIO
 
 JOURNAL_SOCKET = "/run/systemd/journal/socket"
@@ -95,3 +97,50 @@ def setup_logging(level: int | str = "INFO", target: str = "auto", stream: TextI
     if why:
         logging.getLogger(__name__).warning("logging to stderr: %s", why)
     return kind
+
+
+class Throttled:
+    """Logs a repeated problem at most once per ``interval_s`` per key, with how many were held back.
+
+    ``throttle.warning(log, "control", "refused: %s", reason)`` logs the first at once; those
+    within the next ``interval_s`` are only counted, and the next line that gets through says
+    ``(and 41 more like it since the last such line)``. A flood cannot fill the journal, and the count
+    is not lost. Thread-safe; at most ``max_keys`` keys are remembered (the oldest goes first).
+    """
+
+    def __init__(self, interval_s: float = 10.0, max_keys: int = 64,
+                 clock: Callable[[], float] | None = None) -> None:
+        self.interval_s = interval_s
+        self.max_keys = max_keys
+        self._clock = clock or time.monotonic
+        self._lock = threading.Lock()
+        self._state: dict[str, list[float]] = {}       # key -> [last logged at, held back since]
+
+    def allow(self, key: str) -> int | None:
+        """None: hold this one back (counted); else the number held back since the last line."""
+        now = self._clock()
+        with self._lock:
+            st = self._state.get(key)
+            if st is None:
+                if len(self._state) >= self.max_keys:
+                    self._state.pop(next(iter(self._state)))
+                self._state[key] = [now, 0]
+                return 0
+            if now - st[0] < self.interval_s:
+                st[1] += 1
+                return None
+            held, st[0], st[1] = int(st[1]), now, 0
+            return held
+
+    def log(self, logger: logging.Logger, level: int, key: str, msg: str, *args, **kwargs) -> bool:
+        """Log ``msg % args`` unless held back; returns whether a line was written."""
+        held = self.allow(key)
+        if held is None:
+            return False
+        if held:
+            msg = f"{msg} (and {held} more like it since the last such line)"
+        logger.log(level, msg, *args, **kwargs)
+        return True
+
+    def warning(self, logger: logging.Logger, key: str, msg: str, *args, **kwargs) -> bool:
+        return self.log(logger, logging.WARNING, key, msg, *args, **kwargs)

@@ -225,8 +225,9 @@ def test_bad_control_is_counted_good_one_arrives(zcfg, connect, caplog):
         assert wait_until(lambda: received)
         assert received == [good]
         assert pub.counts["controls_bad"] == 3 and pub.counts["controls"] == 1
+        # one line for the three (a flood of them would be one line per 10 s, with a count)
         bad = [r.getMessage() for r in caplog.records if "bad control" in r.getMessage()]
-        assert len(bad) == 3 and "zoom" in bad[1] and "name" in bad[2]
+        assert len(bad) == 1
 
     def raising(msg):
         raise RuntimeError("renderer busy")

@@ -7,6 +7,8 @@ from pathlib import Path
 
 from appliance.cli.common import with_config
 from appliance.config import DEFAULT_CONFIG, load_config
+from appliance.config.security import CREDENTIAL, ZenohAuth, ZenohTls
+from appliance.publish.security import is_tls
 from appliance.errors import ApplianceError
 from appliance.tools.doctor import diagnose, exit_code, format_table, summary
 from appliance.tools.record import RESERVE_MB, record
@@ -55,6 +57,12 @@ def register_watch(sub) -> None:
     w.add_argument("--control", metavar="'NAME eye=x,y,z [target=x,y,z] [fov=deg]'",
                    help="send one ControlMessage that moves (or adds) viewpoint NAME")
     w.add_argument("--status", action="store_true", help="ask the status queryable and print its answer")
+    w.add_argument("--tls-ca", metavar="PEM", help="the site CA that signed the daemon's certificate "
+                                                   "(default: the config's zenoh.tls.ca)")
+    w.add_argument("--tls-cert", metavar="PEM", help="this display's certificate, for mutual TLS")
+    w.add_argument("--tls-key", metavar="PEM", help="this display's private key, for mutual TLS")
+    w.add_argument("--user", help="user name to give the daemon or router (zenoh.auth)")
+    w.add_argument("--password-file", metavar="FILE", help="a file whose first line is --user's password")
     w.set_defaults(func=cmd_watch)
 
 
@@ -63,11 +71,31 @@ def cmd_watch(args) -> int:
     endpoints = args.connect or daemon_endpoints(cfg.zenoh)
     control = parse_control(args.control) if args.control else None
     only_once = (args.status or control is not None) and args.duration is None
+    tls, auth = watch_identity(args, cfg, endpoints)
     watch(endpoints, cfg.zenoh.prefix, args.box or cfg.box,
           duration=0.0 if only_once else args.duration,
           save=Path(args.save) if args.save else None,
-          control=control, status=args.status, stream=not only_once)
+          control=control, status=args.status, stream=not only_once, tls=tls, auth=auth)
     return 0
+
+
+def watch_identity(args, cfg, endpoints: list[str]) -> tuple[ZenohTls, ZenohAuth]:
+    """watch's TLS and user/password from its flags; for tls/ endpoints the CA defaults to the config's."""
+    def path(value: str | None) -> str:          # a flag's path is the shell's, not the config's
+        return value if not value or value.startswith(CREDENTIAL) else str(Path(value).resolve())
+
+    cert, key = path(args.tls_cert), path(args.tls_key)
+    if bool(cert) != bool(key):
+        raise ApplianceError("--tls-cert and --tls-key go together: this display's certificate and "
+                             "its private key")
+    ca = path(args.tls_ca)
+    if not ca and cfg.zenoh.tls.ca and any(is_tls(ep) for ep in endpoints):
+        ca = cfg.zenoh.tls.ca if cfg.zenoh.tls.ca.startswith(CREDENTIAL) else str(cfg.resolve(cfg.zenoh.tls.ca))
+    tls = ZenohTls(ca=ca, cert=cert, key=key, mtls=bool(cert))
+    if bool(args.user) != bool(args.password_file):
+        raise ApplianceError("--user and --password-file go together")
+    auth = ZenohAuth(user=args.user or "", password_file=path(args.password_file))
+    return tls, auth
 
 
 def cmd_record(args) -> int:

@@ -3,9 +3,10 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from appliance.config.base import Strict
+from appliance.config.security import ZenohAcl, ZenohAuth, ZenohTls
 
 
 class Detector(Strict):
@@ -172,6 +173,22 @@ class Render(Strict):
         "also render each real camera's view with the 3D model over it (the paper's Fig. 6)"))
     jpeg_quality: int = Field(80, ge=10, le=100, description=(
         "JPEG quality of the published views: higher is sharper and more bytes on the network"))
+    max_viewpoints: int = Field(4, ge=1, le=32, description=(
+        "at most this many viewpoints, the configured ones included: a control message naming a "
+        "new one beyond it is refused (each costs a render, about 14 ms on 2 cores, and GPU memory)"))
+    viewpoint_margin_mm: float = Field(500.0, gt=0, le=10000, description=(
+        "a control message's eye and target must lie within this of the box around the cameras, "
+        "the ports and the configured viewpoints, mm"))
+
+    @model_validator(mode="after")
+    def _within_max(self) -> "Render":
+        if len(self.viewpoints) > self.max_viewpoints:
+            raise ValueError(f"{len(self.viewpoints)} viewpoints, more than max_viewpoints "
+                             f"({self.max_viewpoints}): raise max_viewpoints or list fewer")
+        names = [vp.name for vp in self.viewpoints]
+        if len(set(names)) != len(names):
+            raise ValueError(f"viewpoint names must differ (they are Zenoh keys): {names}")
+        return self
 
 
 class Zenoh(Strict):
@@ -186,6 +203,19 @@ class Zenoh(Strict):
         "multicast and gossip scouting; off, so the session reaches only the endpoints named"))
     prefix: str = Field("easyvis", description=(
         "the first part of every key (`<prefix>/<box>/...`), to share a Zenoh network with others"))
+    tls: ZenohTls = Field(ZenohTls(), description=(
+        "TLS for tls/ endpoints: the site CA, this node's certificate and key, mutual TLS"))
+    auth: ZenohAuth = Field(ZenohAuth(), description="Zenoh's user/password authentication")
+    acl: ZenohAcl = Field(ZenohAcl(), description="who may view and who may move viewpoints")
+    insecure: bool = Field(False, description=(
+        "say that listening beyond loopback without TLS is meant (a closed lab network): the "
+        "warning at start and in doctor becomes a note; anyone who reaches the port may then move "
+        "viewpoints and publish poses the displays would show"))
+    control_rate_hz: float = Field(10.0, gt=0, le=1000, description=(
+        "control messages a second one source may send (the Zenoh id it stamps); more are refused "
+        "and counted; all sources together get 4 times this"))
+    control_burst: int = Field(20, ge=1, le=1000, description=(
+        "control messages one source may send at once before control_rate_hz applies"))
 
 
 class Pipeline(Strict):

@@ -1,5 +1,8 @@
-"""Builds the parts a config describes: the rig, the camera source, the detector."""
+"""Builds the parts a config describes: the rig, the camera source, the detector, the box a
+viewpoint may look from."""
 from __future__ import annotations
+
+import numpy as np
 
 from appliance.config import ApplianceConfig
 from appliance.detect.guided import GuidedStage
@@ -129,3 +132,18 @@ def _frame_hw(cfg: ApplianceConfig) -> tuple[int, int]:
         return (cfg.sim.height, cfg.sim.width)
     v = getattr(cfg.source, "v4l2", None)
     return (v.height, v.width) if v is not None else (480, 640)
+
+
+def viewpoint_bounds(cfg: ApplianceConfig, rig: Rig) -> tuple[np.ndarray, np.ndarray]:
+    """((3,) low, (3,) high) mm: the box a display's viewpoint may look from and at.
+
+    The corners of the cameras' centres, the trocar ports, the configured viewpoints and the
+    rig frame's origin, widened by ``render.viewpoint_margin_mm`` on every side.
+    """
+    points = [np.zeros((1, 3)), rig.centers.reshape(-1, 3)]
+    points += [np.asarray(cfg.reconstruct.ports, float).reshape(-1, 3)]
+    points += [np.array([vp.eye, vp.target], float) for vp in cfg.render.viewpoints]
+    pts = np.concatenate(points)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    margin = cfg.render.viewpoint_margin_mm
+    return pts.min(axis=0) - margin, pts.max(axis=0) + margin

@@ -23,10 +23,13 @@ from dataclasses import dataclass
 import cv2
 
 from appliance.config import ApplianceConfig
+from appliance.errors import ControlRefused
+from appliance.logs import Throttled
 from appliance.publish.messages import pose_message
+from appliance.publish.publisher import Publisher
 from appliance.reconstruct.reconstructor import Reconstruction, Reconstructor
 from appliance.render.novel import NovelViews, load_background
-from appliance.pipeline.build import build_detector, build_rig, build_source, check_rig
+from appliance.pipeline.build import build_detector, build_rig, build_source, check_rig, viewpoint_bounds
 from appliance.publish.schema import FrameMeta, StatsMessage
 from appliance.pipeline.stats import Degrader, LoopStats
 from appliance.reconstruct.track import Tracker
@@ -89,7 +92,7 @@ class Pipeline:
         self.stop = threading.Event()
         self.first_done = threading.Event()
         self.novel: NovelViews | None = None
-        self._viewpoint_updates: list = []
+        self._throttle = Throttled()
         self.errors: list[str] = []
         self.on_processed = None        # called with each Processed on the main thread (bench, tools)
         self._gaps: collections.deque[int] = collections.deque(maxlen=15)   # ns between arrivals
@@ -151,7 +154,8 @@ class Pipeline:
     # -- render -> publish (render thread) --------------------------------------
     def _render(self) -> None:
         try:
-            self.novel = NovelViews(self.cfg.render, load_background(self.cfg.render.background, self.cfg.resolve))
+            self.novel = NovelViews(self.cfg.render, load_background(self.cfg.render.background, self.cfg.resolve),
+                                    bounds_mm=viewpoint_bounds(self.cfg, self.rig))
         except Exception as exc:
             self._fault("render", exc)
             self.stop.set()
@@ -203,15 +207,18 @@ class Pipeline:
         if len(self.errors) < 100:
             self.errors.append(msg)
         self.stats.note = msg[:200]
-        log.warning("%s", msg)
+        self._throttle.warning(log, stage, "%s", msg)      # not 14 lines a second of the same
 
     def on_control(self, msg) -> None:
-        if self.novel is not None:
-            self.novel.set_viewpoint(msg.name, msg.eye, msg.target, msg.fov_deg)
+        """Apply a ControlMessage (a Zenoh thread); ControlRefused says why one cannot be."""
+        if self.novel is None:
+            raise ControlRefused(f"viewpoint {msg.name!r}: the renderer is not up yet; send it again")
+        self.novel.set_viewpoint(msg.name, msg.eye, msg.target, msg.fov_deg)
 
     def status(self) -> StatsMessage:
         snap = self.stats.snapshot(self.cfg.box, self.detector.provider)
-        return StatsMessage(**snap, detector_passes=self.detector.counters())
+        controls = self.publisher.control_counts() if isinstance(self.publisher, Publisher) else {}
+        return StatsMessage(**snap, detector_passes=self.detector.counters(), controls=controls)
 
     def _next_frameset(self):
         """The newest frame set; or, if it has waited so long that the next is due within

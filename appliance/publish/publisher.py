@@ -31,6 +31,12 @@ monotonic capture and publish times (pose samples: ``view="pose"``,
 
 Callbacks (``status``, ``on_control``) run on a Zenoh thread: keep them short
 and thread-safe (e.g. copy a stats snapshot; put a control message on a queue).
+Control samples pass :class:`~appliance.publish.control.ControlGate` first (rate,
+schema, counting); ``on_control`` may refuse one by raising ControlRefused.
+
+TLS, user/password and access control come from ``[zenoh]`` through
+:mod:`appliance.publish.security`, which also checks at start what Zenoh would
+otherwise get wrong silently.
 """
 from __future__ import annotations
 
@@ -46,13 +52,13 @@ from pydantic import ValidationError
 from appliance.config.models import Zenoh
 from appliance.errors import ConfigError
 from appliance.logs import fields
-from appliance.publish.schema import ControlMessage, FrameMeta, PoseMessage, StatsMessage
+from appliance.publish import security
+from appliance.publish.control import ControlGate, short_error
 
 log = logging.getLogger(__name__)
 
 DROP_WAIT_US = 1_000               # a DROP put waits at most this for room in a full queue
 DROP_WAIT_FRAGMENTS_US = 5_000     # ... per fragmented message (library default: 50 ms)
-CONTROL_MAX_BYTES = 64 * 1024      # a control message is a few hundred bytes; larger is refused unread
 
 _PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
 _HOST_PORT = ("tcp", "udp", "tls", "quic", "ws")
@@ -78,13 +84,16 @@ def check_endpoint(endpoint: str, where: str, *, listen: bool) -> None:
                               f"{low}-65535 ({example}; IPv6: tcp/[::1]:7447)")
 
 
-def zenoh_config(cfg: Zenoh) -> zenoh.Config:
+def zenoh_config(cfg: Zenoh, resolve: Callable[[str], object] | None = None,
+                 base: str | None = None) -> zenoh.Config:
     """The Zenoh session config for ``cfg``: explicit endpoints, scouting off unless enabled.
 
     Never the library default, which joins multicast 224.0.0.224:7446 and
     listens on every interface. ``multicast_scouting`` turns on both multicast
     and gossip scouting. A client cannot listen, so ``listen`` is ignored in
-    client mode.
+    client mode. ``resolve`` turns a relative path of ``[zenoh.tls]`` /
+    ``[zenoh.auth]`` into one (the config's ``resolve``); ``base`` is the box's
+    ``<prefix>/<box>``, which ``zenoh.acl`` needs.
     """
     listen = [] if cfg.mode == "client" else list(cfg.listen)
     for ep in listen:
@@ -110,6 +119,7 @@ def zenoh_config(cfg: Zenoh) -> zenoh.Config:
             # same-host peers; our samples are <100 kB JPEGs and the displays are other machines.
             "shared_memory": {"enabled": False}},
     }
+    security.apply(doc, cfg, resolve, base)
     try:
         return zenoh.Config.from_json5(json.dumps(doc))
     except zenoh.ZError as exc:
@@ -117,14 +127,27 @@ def zenoh_config(cfg: Zenoh) -> zenoh.Config:
                           f"fix [zenoh] in the config") from None
 
 
-def open_session(cfg: Zenoh) -> zenoh.Session:
+def open_session(cfg: Zenoh, resolve: Callable[[str], object] | None = None,
+                 base: str | None = None) -> zenoh.Session:
     """``zenoh.open(zenoh_config(cfg))``, with a ConfigError that says what to fix."""
-    conf = zenoh_config(cfg)
+    conf = zenoh_config(cfg, resolve, base)
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
         msg = _zmsg(exc)
-        if "already in use" in msg:
+        tls_hint = security.open_error_hint(msg, cfg)
+        if tls_hint and "Unable to connect" in msg:
+            # a client is told only that much: ask the listener ourselves why it refuses
+            reasons = [r for ep in cfg.connect if (r := security.probe_tls(ep, cfg, resolve))]
+            if reasons:
+                tls_hint = reasons[0]
+            elif cfg.auth.user and all(security.is_tls(ep) for ep in cfg.connect):
+                tls_hint = ("the TLS handshake passes, so the listener refused the user name or "
+                            "password: check zenoh.auth.user and zenoh.auth.password_file "
+                            "(appliance watch: --user, --password-file)")
+        if tls_hint:
+            hint = tls_hint
+        elif "already in use" in msg:
             hint = ("another appliance (or zenohd) already listens there: stop it or choose another "
                     "port in zenoh.listen")
         elif "Unable to connect" in msg:
@@ -139,6 +162,7 @@ def open_session(cfg: Zenoh) -> zenoh.Session:
 def _zmsg(exc: Exception) -> str:
     """A ZError's message without the Rust source location."""
     text = str(exc).strip()
+    text = text.split(" on: TransportLinkUnicast", 1)[0]      # a page of link internals follows
     return text.split(" at /", 1)[0].strip() if " at /" in text else text
 
 
@@ -161,18 +185,22 @@ class Publisher:
 
     def __init__(self, cfg: Zenoh, box: str,
                  status: Callable[[], dict | StatsMessage] | None = None,
-                 on_control: Callable[[ControlMessage], None] | None = None) -> None:
+                 on_control: Callable[[ControlMessage], None] | None = None,
+                 resolve: Callable[[str], object] | None = None) -> None:
         self.base = f"{check_key_part(cfg.prefix, 'prefix')}/{check_key_part(box, 'box')}"
         self.box = box
         self._status = status
-        self._on_control = on_control
+        self._control = ControlGate(on_control, cfg.control_rate_hz, cfg.control_burst)
         self._lock = threading.Lock()
         self._counts = dict(views=0, poses=0, stats=0, put_errors=0, status_queries=0,
-                            status_errors=0, controls=0, controls_bad=0, control_errors=0)
+                            status_errors=0)
         self._views: dict[str, zenoh.Publisher] = {}
         self._displays: set[str] = set()
         self._closed = False
-        self._session = open_session(cfg)
+        self.exposure = security.exposure(cfg)      # why this listener is open to the network, or ""
+        if self.exposure:
+            (log.info if cfg.insecure else log.warning)("%s", self.exposure)
+        self._session = open_session(cfg, resolve, self.base)
         try:
             s = self._session
             self._pose = s.declare_publisher(
@@ -259,9 +287,17 @@ class Publisher:
 
     @property
     def counts(self) -> dict[str, int]:
-        """Samples put, failed puts, status queries, control messages good and bad (a copy)."""
+        """Samples put, failed puts, status queries, control messages by outcome (a copy)."""
         with self._lock:
-            return dict(self._counts)
+            out = dict(self._counts)
+        c = self._control.counts()
+        out.update(controls=c["applied"], controls_bad=c["invalid"], controls_refused=c["refused"],
+                   controls_limited=c["rate_limited"], control_errors=c["errors"])
+        return out
+
+    def control_counts(self) -> dict[str, int]:
+        """Control messages since start: applied, invalid, refused, rate_limited, errors."""
+        return self._control.counts()
 
     @property
     def session(self) -> zenoh.Session:
@@ -286,35 +322,13 @@ class Publisher:
             except Exception as exc:  # a broken status callback must not take the session down
                 n = self._count("status_errors")
                 if _worth_logging(n):
-                    log.warning("status query failed: %s", _short(exc), extra=fields(count=n))
-                query.reply_err(f"status unavailable: {_short(exc)}")
+                    log.warning("status query failed: %s", short_error(exc), extra=fields(count=n))
+                query.reply_err(f"status unavailable: {short_error(exc)}")
                 return
             query.reply(f"{self.base}/status", body, encoding=zenoh.Encoding.APPLICATION_JSON)
 
     def _on_control_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            if sample.kind != zenoh.SampleKind.PUT:
-                raise ValueError("a delete is not a control message")
-            raw = sample.payload.to_bytes()
-            if len(raw) > CONTROL_MAX_BYTES:
-                raise ValueError(f"{len(raw)} bytes, more than {CONTROL_MAX_BYTES}")
-            msg = ControlMessage.model_validate_json(raw)
-        except (ValidationError, ValueError) as exc:
-            n = self._count("controls_bad")
-            if _worth_logging(n):
-                log.warning("bad control message ignored: %s", _short(exc),
-                            extra=fields(key=str(sample.key_expr), count=n))
-            return
-        self._count("controls")
-        if self._on_control is None:
-            return
-        try:
-            self._on_control(msg)
-        except Exception:
-            n = self._count("control_errors")
-            if _worth_logging(n):
-                log.exception("control handler failed on %s", msg.model_dump_json(),
-                              extra=fields(count=n))
+        self._control(sample)
 
     def _on_display(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -348,12 +362,3 @@ def _worth_logging(n: int) -> bool:
     """Log the first few of a repeated problem, then every 100th, so a flood cannot fill the journal."""
     return n <= 5 or n % 100 == 0
 
-
-def _short(exc: Exception) -> str:
-    if isinstance(exc, ValidationError):
-        errs = exc.errors()
-        first = errs[0]
-        loc = ".".join(str(p) for p in first["loc"]) or "(message)"
-        more = f" (+{len(errs) - 1} more)" if len(errs) > 1 else ""
-        return f"{loc}: {first['msg']}{more}"
-    return str(exc)

@@ -11,11 +11,12 @@ Key space per box (``<p>`` = zenoh.prefix, default "easyvis"; ``<box>`` = box na
 """
 from __future__ import annotations
 
+import math
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-SCHEMA_VERSION = 2  # 2: ToolPose.port_mm
+SCHEMA_VERSION = 3  # 2: ToolPose.port_mm; 3: StatsMessage.controls
 
 
 class _Msg(BaseModel):
@@ -84,6 +85,9 @@ class StatsMessage(_Msg):
     provider: str = ""
     # detect passes since start: "full" (every view whole), "windows" (tracker-guided)
     detector_passes: dict[str, int] = {}
+    # control messages since start: "applied", and those refused: "invalid" (not a valid
+    # ControlMessage), "refused" (out of the box, beyond max_viewpoints), "rate_limited"
+    controls: dict[str, int] = {}
     note: str = ""
     frames_empty: int = 0                    # frame sets with no view at all (not processed)
     views_now: int | None = None             # views in the newest frame set (0: none came)
@@ -91,12 +95,47 @@ class StatsMessage(_Msg):
     no_views_s: float | None = None          # how long no view has come; None while views come
 
 
+CONTROL_MAX_MM = 100_000.0      # no box is 100 m across; the daemon bounds eye and target far tighter
+CONTROL_MIN_LOOK_MM = 1.0       # eye and target closer than this give no direction to look in
+
+
 class ControlMessage(_Msg):
-    """Move (or add) a virtual viewpoint at run time."""
+    """Move (or add) a virtual viewpoint at run time.
+
+    Whatever a display sends, a message that validates here gives a camera that can be built:
+    finite numbers only (NaN, inf and 1e309, which JSON parsing turns into inf, are refused),
+    eye and target apart, a field of view a pinhole can have, a name that is one Zenoh key
+    chunk and no other view's (``overlay-<camera>`` is the back-projection's). The daemon also
+    bounds eye and target to the box (``render.viewpoint_margin_mm``) and the number of
+    viewpoints (``render.max_viewpoints``).
+    """
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     v: int = SCHEMA_VERSION
     action: Literal["set_viewpoint"] = "set_viewpoint"
-    name: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")
+    name: str = Field(pattern=r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,31}$")
     eye: tuple[float, float, float]
     target: tuple[float, float, float] = (0.0, 0.0, 0.0)
     fov_deg: float = Field(60.0, gt=5, lt=170)
+
+    @field_validator("eye", "target")
+    @classmethod
+    def _bounded(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if any(abs(x) > CONTROL_MAX_MM for x in v):
+            raise ValueError(f"coordinates beyond {CONTROL_MAX_MM:.0f} mm")
+        return v
+
+    @field_validator("name")
+    @classmethod
+    def _not_an_overlay(cls, v: str) -> str:
+        if v.startswith("overlay-"):
+            raise ValueError("names overlay-<camera> are the back-projection views'")
+        return v
+
+    @model_validator(mode="after")
+    def _eye_off_target(self) -> "ControlMessage":
+        if math.dist(self.eye, self.target) < CONTROL_MIN_LOOK_MM:
+            raise ValueError(f"eye {list(self.eye)} and target {list(self.target)} are less than "
+                             f"{CONTROL_MIN_LOOK_MM:g} mm apart: no direction to look in")
+        return self

@@ -9,9 +9,14 @@ Degrade levels, in the order the loop applies them when rendering and publishing
 a frame's views takes longer than the frame budget: 0 every viewpoint at full
 size; 1 only the first viewpoint; 2 the first at half resolution; 3 the first at
 half resolution, every other frame.
+
+Viewpoints come from the config and, at run time, from displays (``set_viewpoint``), which
+refuses one it could not render (``ControlRefused``, with why). A viewpoint whose camera still
+cannot be built when it is drawn is dropped with a logged reason; the others render on.
 """
 from __future__ import annotations
 
+import logging
 import threading
 from pathlib import Path
 
@@ -21,7 +26,8 @@ import trimesh
 
 from appliance.config import Render as RenderConfig
 from appliance.config import Viewpoint
-from appliance.errors import RenderError
+from appliance.errors import ControlRefused, RenderError
+from appliance.logs import Throttled, fields
 from appliance.render.gl import create_context
 from appliance.reconstruct.reconstructor import Reconstruction
 from appliance.geometry.rig import Camera
@@ -30,6 +36,8 @@ from appliance.geometry.viewpoint import intrinsics, look_at
 from appliance.render.scene import Bean, Grasper, Look, Scene
 
 MAX_LEVEL = 3
+
+log = logging.getLogger(__name__)
 
 
 def viewpoint_camera(vp: Viewpoint, scale: float = 1.0) -> Camera:
@@ -74,15 +82,35 @@ def load_background(spec: str, resolve) -> trimesh.Trimesh | None:
     return mesh
 
 
+def camera_problem(vp: Viewpoint) -> str:
+    """Why no camera can be built for ``vp`` ("" when one can)."""
+    try:
+        with np.errstate(invalid="ignore", divide="ignore"):    # NaN is what we are looking for
+            cam = viewpoint_camera(vp)
+    except Exception as exc:  # Camera checks R, t, K and raises its own errors
+        return f"{type(exc).__name__}: {exc}"
+    if not (np.isfinite(cam.R).all() and np.isfinite(cam.t).all() and np.isfinite(cam.K).all()):
+        return "its pose or intrinsics are not finite"
+    return ""
+
+
 class NovelViews:
-    """Renders the virtual viewpoints of the config; thread-safe viewpoint updates."""
+    """Renders the virtual viewpoints of the config; thread-safe viewpoint updates.
+
+    ``bounds_mm``: ((3,) low, (3,) high) corners of the box a display's eye and target must lie
+    in (None: anywhere); ``cfg.max_viewpoints`` caps how many there are.
+    """
 
     def __init__(self, cfg: RenderConfig, background: trimesh.Trimesh | None = None, ctx=None,
-                 look: Look = Look()):
+                 look: Look = Look(), bounds_mm: tuple[np.ndarray, np.ndarray] | None = None):
         self.ctx = ctx or create_context()
         self.background = background
         self.look = look
         self.viewpoints: list[Viewpoint] = list(cfg.viewpoints)
+        self.max_viewpoints = cfg.max_viewpoints
+        self.bounds_mm = None if bounds_mm is None else tuple(np.asarray(b, float) for b in bounds_mm)
+        self.dropped: list[str] = []        # why each dropped viewpoint was dropped
+        self._throttle = Throttled()
         self._lock = threading.Lock()
         self._renderers: dict[tuple[int, int], Renderer] = {}
         self._static: dict[str, tuple[tuple, object]] = {}  # viewpoint -> (its pose and size, box layer)
@@ -93,16 +121,53 @@ class NovelViews:
             self._renderers[(w, h)] = Renderer(w, h, ctx=self.ctx, background=self.background)
         return self._renderers[(w, h)]
 
-    def set_viewpoint(self, name: str, eye, target, fov_deg: float) -> None:
+    def set_viewpoint(self, name: str, eye, target, fov_deg: float) -> bool:
+        """Move viewpoint ``name``, or add it (True) below ``max_viewpoints``; ControlRefused otherwise.
+
+        Called from a Zenoh thread; the render thread picks the change up at its next frame.
+        """
+        eye, target = tuple(float(v) for v in eye), tuple(float(v) for v in target)
+        if self.bounds_mm is not None:
+            lo, hi = self.bounds_mm
+            for what, p in (("eye", eye), ("target", target)):
+                if not ((np.asarray(p) >= lo) & (np.asarray(p) <= hi)).all():
+                    raise ControlRefused(
+                        f"viewpoint {name!r}: {what} {list(p)} mm is outside the box it may look from "
+                        f"({np.round(lo).tolist()} to {np.round(hi).tolist()} mm; "
+                        f"render.viewpoint_margin_mm)")
+        update = dict(eye=eye, target=target, fov_deg=float(fov_deg))
         with self._lock:
-            for i, vp in enumerate(self.viewpoints):
-                if vp.name == name:
-                    self.viewpoints[i] = vp.model_copy(update=dict(eye=tuple(eye), target=tuple(target),
-                                                                   fov_deg=fov_deg))
-                    return
-            base = self.viewpoints[0] if self.viewpoints else Viewpoint(name=name, eye=tuple(eye))
-            self.viewpoints.append(base.model_copy(update=dict(name=name, eye=tuple(eye),
-                                                               target=tuple(target), fov_deg=fov_deg)))
+            index = next((i for i, vp in enumerate(self.viewpoints) if vp.name == name), None)
+            if index is None and len(self.viewpoints) >= self.max_viewpoints:
+                raise ControlRefused(
+                    f"viewpoint {name!r}: there are already {len(self.viewpoints)} viewpoints "
+                    f"(render.max_viewpoints = {self.max_viewpoints}); move one of "
+                    f"{[vp.name for vp in self.viewpoints]} instead")
+            if index is not None:
+                new = self.viewpoints[index].model_copy(update=update)
+            else:
+                base = self.viewpoints[0] if self.viewpoints else Viewpoint(name=name, eye=eye)
+                new = base.model_copy(update=dict(update, name=name))
+            problem = camera_problem(new)
+            if problem:
+                raise ControlRefused(f"viewpoint {name!r}: no camera can be built: {problem}")
+            if index is None:
+                self.viewpoints.append(new)
+            else:
+                self.viewpoints[index] = new
+            return index is None
+
+    def _drop(self, vp: Viewpoint, why: str) -> None:
+        """Take a viewpoint that cannot be drawn out of the list (if nobody has moved it since)."""
+        with self._lock:
+            if vp in self.viewpoints:
+                self.viewpoints.remove(vp)
+        cached = self._static.pop(vp.name, None)
+        if cached is not None:
+            cached[1].release()
+        if len(self.dropped) < 100:
+            self.dropped.append(f"{vp.name}: {why}")
+        log.warning("viewpoint %r dropped: %s", vp.name, why, extra=fields(viewpoint=vp.name))
 
     def render(self, rec: Reconstruction, level: int = 0) -> list[tuple[str, np.ndarray]]:
         """[(viewpoint name, (H, W, 3) BGR image)] at a degrade level."""
@@ -115,11 +180,24 @@ class NovelViews:
             vps = vps[:1]
         scale = 0.5 if level >= 2 else 1.0
         scene = scene_from_reconstruction(rec)
-        out = []
+        out, failed = [], None
         for vp in vps:
-            cam = viewpoint_camera(vp, scale)
-            r = self._renderer(*cam.size)
-            out.append((vp.name, r.render(scene, cam, self.look, static=self._static_layer(vp, cam, r)).image))
+            try:
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    cam = viewpoint_camera(vp, scale)
+            except Exception as exc:   # e.g. a config viewpoint with eye == target: drop it, go on
+                self._drop(vp, f"no camera can be built: {type(exc).__name__}: {exc}")
+                continue
+            try:
+                r = self._renderer(*cam.size)
+                out.append((vp.name, r.render(scene, cam, self.look,
+                                              static=self._static_layer(vp, cam, r)).image))
+            except Exception as exc:   # one view failing this frame must not cost the others theirs
+                failed = exc
+                self._throttle.warning(log, vp.name, "viewpoint %r not rendered: %s: %s", vp.name,
+                                       type(exc).__name__, exc, extra=fields(viewpoint=vp.name))
+        if failed is not None and not out:
+            raise failed               # nothing rendered: the loop counts and reports it
         return out
 
     def _static_layer(self, vp: Viewpoint, cam: Camera, renderer: Renderer):

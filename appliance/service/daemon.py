@@ -100,7 +100,8 @@ def run(cfg: ApplianceConfig, duration_s: float | None = None, quiet: bool = Fal
     if publish:
         from appliance.publish.publisher import Publisher
 
-        publisher = Publisher(cfg.zenoh, cfg.box, status=pipeline.status, on_control=pipeline.on_control)
+        publisher = Publisher(cfg.zenoh, cfg.box, status=pipeline.status, on_control=pipeline.on_control,
+                              resolve=cfg.resolve)
         pipeline.publisher = publisher
 
     def _stop(signum, _frame):
@@ -132,8 +133,11 @@ def run(cfg: ApplianceConfig, duration_s: float | None = None, quiet: bool = Fal
         if not quiet:
             print(pipeline.stats.line(snap), flush=True)
 
-    log.info("running box %s: %d views, detector %s, zenoh %s %s", cfg.box, len(pipeline.rig),
-             pipeline.detector.provider, cfg.zenoh.mode, cfg.zenoh.listen or cfg.zenoh.connect)
+    from appliance.publish.security import describe
+
+    log.info("running box %s: %d views, detector %s, zenoh %s %s (%s)", cfg.box, len(pipeline.rig),
+             pipeline.detector.provider, cfg.zenoh.mode, cfg.zenoh.listen or cfg.zenoh.connect,
+             describe(cfg.zenoh))
     t0 = time.monotonic()
     try:
         pipeline.run(duration_s, on_second=on_second)

@@ -15,6 +15,12 @@ a network they are not shown.
 
 The subscriber callback only queues samples; parsing and writing files happen
 on the main thread, so a slow disk cannot stall the Zenoh session.
+
+On a secured network (``tls/`` endpoints, ``[zenoh.tls]``, ``[zenoh.auth]``) watch
+connects with the display's own certificate and key, or user name and password
+(``--tls-cert``/``--tls-key``, ``--user``/``--password-file``), checked against the
+site CA (``--tls-ca``, default the config's ``zenoh.tls.ca``). A control message is
+stamped with this session's Zenoh id, the source the daemon rate-limits by.
 """
 from __future__ import annotations
 
@@ -32,6 +38,7 @@ import zenoh
 from pydantic import ValidationError
 
 from appliance.config.models import Zenoh
+from appliance.config.security import ZenohAuth, ZenohTls
 from appliance.errors import ConfigError
 from appliance.publish.publisher import check_endpoint, open_session
 from appliance.publish.schema import ControlMessage, FrameMeta, StatsMessage
@@ -135,18 +142,27 @@ class KeyStats:
         return text
 
 
+def client_config(endpoints: list[str], prefix: str, tls: ZenohTls | None = None,
+                  auth: ZenohAuth | None = None) -> Zenoh:
+    """The Zenoh client config a display uses: ``endpoints``, and its own TLS identity / account."""
+    return Zenoh(mode="client", listen=[], connect=list(endpoints), prefix=prefix,
+                 tls=tls or ZenohTls(), auth=auth or ZenohAuth())
+
+
 def watch(endpoints: list[str], prefix: str, box: str, *, duration: float | None = None,
           save: Path | None = None, control: ControlMessage | None = None, status: bool = False,
-          stream: bool = True, out: TextIO = sys.stdout) -> dict[str, KeyStats]:
+          stream: bool = True, out: TextIO = sys.stdout, tls: ZenohTls | None = None,
+          auth: ZenohAuth | None = None, resolve=None) -> dict[str, KeyStats]:
     """Connect, optionally send ``control`` / ask ``status``, then print what arrives until ``duration``.
 
     Returns the per-key stats (for tests and scripts). ``duration`` None or 0
-    with ``stream``: until Ctrl-C.
+    with ``stream``: until Ctrl-C. ``tls`` / ``auth``: this display's identity on a
+    secured network (paths through ``resolve``, as in a config).
     """
     for ep in endpoints:
         check_endpoint(ep, "--connect", listen=False)
     base = f"{prefix}/{box}"
-    session = open_session(Zenoh(mode="client", listen=[], connect=list(endpoints), prefix=prefix))
+    session = open_session(client_config(endpoints, prefix, tls, auth), resolve)
     stats: dict[str, KeyStats] = {}
     try:
         token = session.liveliness().declare_token(f"{base}/display/{session.zid()}")
@@ -183,9 +199,11 @@ def _send_control(session: zenoh.Session, base: str, msg: ControlMessage, out: T
         if time.monotonic() > t_end:
             raise ConfigError(f"--control: nobody subscribes to {base}/control within "
                               f"{REPLY_TIMEOUT_S:.0f} s: is `appliance run` running for box "
-                              f"{base.rsplit('/', 1)[1]!r}?")
+                              f"{base.rsplit('/', 1)[1]!r}? (with zenoh.acl on, the daemon shows its "
+                              f"control key only to zenoh.acl.operators)")
         time.sleep(0.01)
-    pub.put(msg.model_dump_json())
+    # stamped with this session's id: the source the daemon's rate limit counts
+    pub.put(msg.model_dump_json(), timestamp=session.new_timestamp())
     print(f"sent to {base}/control: {msg.model_dump_json()}", file=out)
 
 
