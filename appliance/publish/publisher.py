@@ -54,6 +54,7 @@ from appliance.errors import ConfigError
 from appliance.logs import fields
 from appliance.publish import security
 from appliance.publish.control import ControlGate, short_error
+from appliance.publish.schema import ControlMessage, FrameMeta, PoseMessage, StatsMessage
 
 log = logging.getLogger(__name__)
 
