@@ -33,6 +33,7 @@ from appliance.pipeline.build import build_detector, build_rig, build_source, ch
 from appliance.publish.schema import FrameMeta, StatsMessage
 from appliance.pipeline.stats import Degrader, LoopStats
 from appliance.reconstruct.track import Tracker
+from appliance.score.session import SessionScorer
 
 log = logging.getLogger("appliance.pipeline.loop")
 
@@ -85,6 +86,7 @@ class Pipeline:
         self.detector = build_detector(cfg, clip, self.rig)
         self.reconstruct = Reconstructor.from_config(self.rig, cfg)
         self.tracker = Tracker.from_config(cfg)
+        self.scorer = SessionScorer.from_config(cfg)   # training sessions: idle until one starts
         self.publisher = publisher
         self.stats = LoopStats(self.rig.names, cfg.pipeline.warmup_frames)
         self.degrader = Degrader(cfg.pipeline.budget_ms)
@@ -149,6 +151,9 @@ class Pipeline:
         self.stats.time("reconstruct", (t2 - t1) * 1e3)
         if self.publisher is not None:                                # publish (pose first)
             self.publisher.publish_pose(pose_message(self.cfg.box, fs, rec, self.rig.names))
+        for msg in self.scorer.update(rec, fs.capture_ns / 1e9):      # score (after the pose)
+            if self.publisher is not None:
+                self.publisher.publish_session(msg)
         return Processed(fs, rec, started)
 
     # -- render -> publish (render thread) --------------------------------------
@@ -214,6 +219,10 @@ class Pipeline:
         if self.novel is None:
             raise ControlRefused(f"viewpoint {msg.name!r}: the renderer is not up yet; send it again")
         self.novel.set_viewpoint(msg.name, msg.eye, msg.target, msg.fov_deg)
+
+    def on_session_control(self, msg) -> None:
+        """Start or stop a training session (a SessionControl, any thread): at the next frame set."""
+        self.scorer.command(msg)
 
     def status(self) -> StatsMessage:
         snap = self.stats.snapshot(self.cfg.box, self.detector.provider)
@@ -285,3 +294,6 @@ class Pipeline:
                 t.join(timeout=2.0)
             self.source.close()
             sys.setswitchinterval(switch)
+            last = self.scorer.stop()                         # a session still running: its summary
+            if last is not None and self.publisher is not None:
+                self.publisher.publish_session(last)

@@ -54,9 +54,11 @@ from appliance.errors import ConfigError
 from appliance.logs import fields
 from appliance.publish import security
 from appliance.publish.control import ControlGate, short_error
-from appliance.publish.schema import ControlMessage, FrameMeta, PoseMessage, StatsMessage
+from appliance.publish.schema import ControlMessage, FrameMeta, PoseMessage, SessionControl, SessionMessage, StatsMessage
 
 log = logging.getLogger(__name__)
+
+SESSION_CONTROL_MAX_BYTES = 4096   # a session control is a hundred bytes
 
 DROP_WAIT_US = 1_000               # a DROP put waits at most this for room in a full queue
 DROP_WAIT_FRAGMENTS_US = 5_000     # ... per fragmented message (library default: 50 ms)
@@ -338,6 +340,48 @@ class Publisher:
                 self._displays.add(key)
             else:
                 self._displays.discard(key)
+
+    # -- training sessions (appliance/score/) --------------------------------------------
+
+    def serve_sessions(self, on_session_control: Callable[[SessionControl], None]) -> None:
+        """Take SessionControl messages on ``<p>/<box>/session/control`` (a key of its own: who
+        may start a trainee's session is not who may move a view, ``zenoh.acl`` can tell them
+        apart) and hand each valid one to ``on_session_control`` (a Zenoh thread)."""
+        self._on_session_control = on_session_control
+        with self._lock:
+            self._counts.update(session_controls=0, session_controls_bad=0)
+        self._session_control_sub = self._session.declare_subscriber(
+            f"{self.base}/session/control", self._on_session_control_sample)
+
+    def publish_session(self, msg: SessionMessage) -> bool:
+        """Put a SessionMessage on ``<p>/<box>/session`` (DROP at DATA_HIGH, as the stats: once a
+        second and at events; the summary is on disk whatever the network does)."""
+        pub = getattr(self, "_session_pub", None)
+        if pub is None:
+            try:
+                pub = self._session_pub = self._session.declare_publisher(
+                    f"{self.base}/session", encoding=zenoh.Encoding.APPLICATION_JSON,
+                    congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_HIGH)
+            except zenoh.ZError as exc:
+                return self._failed(f"{self.base}/session", exc)
+            with self._lock:
+                self._counts.setdefault("sessions", 0)
+        return self._put(pub, msg.model_dump_json(), None, "sessions")
+
+    def _on_session_control_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            raw = sample.payload.to_bytes()
+            if sample.kind != zenoh.SampleKind.PUT or len(raw) > SESSION_CONTROL_MAX_BYTES:
+                raise ValueError(f"not a put of at most {SESSION_CONTROL_MAX_BYTES} bytes")
+            msg = SessionControl.model_validate_json(raw)
+        except (ValidationError, ValueError) as exc:
+            n = self._count("session_controls_bad")
+            if _worth_logging(n):
+                log.warning("bad session control ignored: %s", exc, extra=fields(key=str(sample.key_expr), count=n))
+            return
+        self._count("session_controls")
+        log.info("session control: %s", msg.model_dump_json(), extra=fields(key=str(sample.key_expr)))
+        self._on_session_control(msg)
 
     # -- lifetime ------------------------------------------------------------------------
 

@@ -8,6 +8,8 @@ Key space per box (``<p>`` = zenoh.prefix, default "easyvis"; ``<box>`` = box na
   <p>/<box>/control       ControlMessage JSON from a display (moves a viewpoint)
   <p>/<box>/alive         liveliness token while the daemon runs
   <p>/<box>/display/<id>  liveliness token of each display (appliance watch), counted by doctor
+  <p>/<box>/session       SessionMessage JSON: a training session's running score (appliance/score/)
+  <p>/<box>/session/control  SessionControl JSON: start or stop a session
 """
 from __future__ import annotations
 
@@ -139,3 +141,97 @@ class ControlMessage(_Msg):
             raise ValueError(f"eye {list(self.eye)} and target {list(self.target)} are less than "
                              f"{CONTROL_MIN_LOOK_MM:g} mm apart: no direction to look in")
         return self
+
+
+# -- training sessions (appliance/score/, docs/scoring.md) ------------------------------------
+# Versioned on their own: a session message changes when scoring does, not when poses do.
+SESSION_SCHEMA_VERSION = 1
+SESSION_ID = r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,99}$"     # a folder name under the state directory
+
+
+class SessionControl(_Msg):
+    """Start or stop a training session, on ``<p>/<box>/session/control``. A start while a
+    session runs stops that one first (its summary is written)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    v: int = SESSION_SCHEMA_VERSION
+    action: Literal["start", "stop"]
+    trainee: str = Field("", max_length=64)
+    task: str = Field("bean-drop", max_length=64)
+    session_id: str = Field("", pattern=r"^$|" + SESSION_ID)   # empty: the daemon names it
+
+
+class SessionEvent(_Msg):
+    """One task event. ``t_s`` is seconds since the session started: for a placement or a drop,
+    when the bean left the jaws; ``confirmed_s`` when its outcome was known (at rest, or not
+    seen again within score.settle_s). ``seen`` false: inferred, not seen (a bean hidden by a
+    cup's wall, or lost out of view)."""
+
+    t_s: float
+    kind: Literal["picked_up", "placed", "dropped"]
+    tool: str
+    bean: int                                 # the bean's track id when it was picked up
+    position_mm: list[float] | None = None    # where it lay, was let go, or came to rest
+    cup: int | None = None                    # placed: the cup; picked_up: the cup it came out of
+    seen: bool = True
+    confirmed_s: float | None = None
+
+
+class ToolMetrics(_Msg):
+    """Motion metrics of one tool (its jaw tips' midpoint) over the session so far. None: not
+    measurable (no transfer, too few samples)."""
+
+    tool: str                                 # "port<i>" (reconstruct.ports[i]) or "track<id>"
+    port_mm: list[float] | None = None
+    samples: int
+    time_in_view_s: float
+    time_out_of_view_s: float
+    path_length_mm: float
+    mean_speed_mm_s: float | None
+    peak_speed_mm_s: float | None
+    idle_time_s: float
+    depth_path_mm: float                      # path along the shaft axis (depth perception)
+    working_volume_cm3: float                 # axis-aligned box around the tip's path
+    transfers: int                            # picked up and let go
+    economy_of_motion: float | None           # straight line / path, pick-up to let-go (ours)
+    path_per_bean_mm: float | None            # path length per bean placed by this tool
+    normalised_jerk: float | None             # median over transfers of T^5/L^2 * integral |jerk|^2
+    placed: int
+    dropped: int
+
+
+class BimanualMetrics(_Msg):
+    """Both tools together, over the time both were in view."""
+
+    tools: list[str]
+    common_time_s: float
+    speed_correlation: float | None           # Pearson r of the two tip speeds (Hofstad 2013)
+    simultaneous_motion_s: float              # both above score.idle_speed_mm_s
+    path_share: list[float]                   # each tool's share of the summed path length
+    path_difference_mm: float                 # first tool's path minus the second's
+
+
+class SessionMessage(_Msg):
+    """A session's state and score. Published once per score.publish_interval_s while it runs
+    and at each event, once more when it stops; the summary file is the stopped message."""
+
+    v: int = SESSION_SCHEMA_VERSION
+    box: str
+    state: Literal["running", "stopped"]
+    session_id: str
+    trainee: str
+    task: str
+    started_utc: str                          # ISO 8601
+    elapsed_s: float
+    beans_placed: int                         # placements less beans taken back out of a cup
+    placements: int
+    drops: int
+    drops_out_of_view: int
+    last_placement_s: float | None
+    events: list[SessionEvent]
+    tools: list[ToolMetrics]
+    bimanual: BimanualMetrics | None = None
+    lowpass_hz: float
+    summary_dir: str = ""                     # stopped: where the summary files are
+    note: str = ""

@@ -49,6 +49,7 @@ class BeanEstimate:
     used: np.ndarray          # (V,) bool
     bpe_px: float
     track_id: int = -1
+    held: bool = False        # the tracker's last position of a bean it lost (track.py's hold_ms)
 
 
 @dataclass(frozen=True)

@@ -147,10 +147,7 @@ class Tracker:
                 keep.append(tr)
             elif t_s - tr.last_seen_s <= self.hold_s:
                 keep.append(tr)
-                if kind == GRASPER:
-                    out.append(dataclasses.replace(tr.last, held=True))
-                else:
-                    out.append(tr.last)
+                out.append(dataclasses.replace(tr.last, held=True))
         tracks[:] = keep
         return out
 

@@ -103,6 +103,7 @@ def run(cfg: ApplianceConfig, duration_s: float | None = None, quiet: bool = Fal
         publisher = Publisher(cfg.zenoh, cfg.box, status=pipeline.status, on_control=pipeline.on_control,
                               resolve=cfg.resolve)
         pipeline.publisher = publisher
+        publisher.serve_sessions(pipeline.on_session_control)     # training sessions (score/)
 
     def _stop(signum, _frame):
         notifier.stopping(f"stopping on {signal.Signals(signum).name}")

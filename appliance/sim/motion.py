@@ -21,6 +21,8 @@ OPEN_DEG, CLOSED_DEG = 48.0, 7.0
 PHASES = (("enter", 1.0), ("approach", 1.0), ("close", 0.4), ("lift", 0.6),
           ("carry", 1.1), ("open", 0.4), ("retreat", 0.5))
 CYCLE_S = sum(d for _, d in PHASES)
+# the bean moves with the jaws from this far into "close" (eased) until this far into "open"
+HOLD_FROM, LET_GO = 0.8, 0.3
 
 
 def _ease(s: float) -> float:
@@ -77,14 +79,14 @@ class BeanDrop:
             wrist = above_bean + s * (grip - above_bean)
         elif phase == "close":
             wrist, opening = grip, OPEN_DEG + s * (CLOSED_DEG - OPEN_DEG)
-            holding = s > 0.8
+            holding = s > HOLD_FROM
         elif phase == "lift":
             wrist, opening, holding = grip + s * (above_bean - grip), CLOSED_DEG, True
         elif phase == "carry":
             wrist, opening, holding = above_bean + s * (cup - above_bean), CLOSED_DEG, True
         elif phase == "open":
             wrist, opening = cup, CLOSED_DEG + s * (OPEN_DEG - CLOSED_DEG)
-            holding = s < 0.3
+            holding = s < LET_GO
         else:  # retreat
             wrist = cup + s * (hover_in - cup)
         wrist = wrist + self._tremor(t)
@@ -96,6 +98,19 @@ class BeanDrop:
             beans[cycle] = np.array([*np.add(CUPS[self.cup_of[cycle]], self.drop_offset[cycle]),
                                      1.0 + BEAN_Z])
         return self._make(t, g, beans)
+
+    def events(self, t0: float, t1: float) -> list[tuple[float, str, int]]:
+        """The task's true events between times t0 and t1: (t, "picked_up" | "placed", bean),
+        in order. A bean is picked up when it starts moving with the jaws and placed when it
+        leaves them for its cup (it lands there at once)."""
+        start = {name: sum(d for _, d in PHASES[:k]) for k, (name, _) in enumerate(PHASES)}
+        dur = dict(PHASES)
+        eased = lambda s: float(np.arccos(1 - 2 * s) / np.pi)   # noqa: E731  (_ease's inverse)
+        pick = start["close"] + dur["close"] * eased(HOLD_FROM)
+        place = start["open"] + dur["open"] * eased(LET_GO)
+        out = [(k * CYCLE_S + dt, kind, k) for k in range(len(self.beans0))
+               for dt, kind in ((pick, "picked_up"), (place, "placed"))]
+        return [e for e in out if t0 <= e[0] <= t1]
 
     def _make(self, t: float, g: Grasper, beans) -> Scene:
         return Scene(graspers=(g,), beans=tuple(Bean(tuple(map(float, b)), float(y))
@@ -110,6 +125,13 @@ class TwoHanded:
     def __init__(self, seed: int = 0, marker: bool = False):
         self.a = BeanDrop(seed=seed, port="right", marker=marker)
         self.b = BeanDrop(seed=seed + 1, port="left", marker=marker)
+
+    def events(self, t0: float, t1: float) -> list[tuple[float, str, int, int]]:
+        """The true events of both: (t, kind, bean, grasper), grasper 0 the right port's."""
+        b_lag = CYCLE_S / 2
+        out = [(t, kind, bean, 0) for t, kind, bean in self.a.events(t0, t1)]
+        out += [(t - b_lag, kind, bean, 1) for t, kind, bean in self.b.events(t0 + b_lag, t1 + b_lag)]
+        return sorted(out)
 
     def scene(self, t: float) -> Scene:
         a, b = self.a.scene(t), self.b.scene(t + CYCLE_S / 2)
