@@ -4,7 +4,8 @@
 
 The daemon runs as its own process on the config's fake array (source.fake.stalled_file is
 pointed at a file this script writes), Zenoh on a free loopback port, a NOTIFY_SOCKET and
-WATCHDOG_USEC=10 s (the unit's WatchdogSec), so every WATCHDOG=1 it sends is seen. One fault at a time, drawn at random:
+WATCHDOG_USEC=10 s (the unit's WatchdogSec), so every WATCHDOG=1 it sends is seen. One fault at a
+time, dealt from a shuffled deck of the kinds (--faults), so that each comes as often:
 
   view_gone     one camera delivers nothing for 2 s (stalled_file)
   array_gone    every camera delivers nothing for 3 s
@@ -262,6 +263,7 @@ class Soak:
         next_fault = t0 + WARMUP_S
         next_rss = t0
         crashed = None
+        deck: list[str] = []
         while time.monotonic() < end:
             if self.proc.poll() is not None:
                 crashed = self.proc.returncode
@@ -273,7 +275,10 @@ class Soak:
                     self.rss.append((now - t0, r))
                 next_rss = now + 5.0
             if now >= next_fault:
-                kind = self.rng.choice(FAULTS)
+                if not deck:
+                    deck = list(self.args.faults)
+                    self.rng.shuffle(deck)
+                kind = deck.pop()
                 self.faults.append(self.fault(kind))
                 next_fault = time.monotonic() + self.rng.uniform(10, 20)
             time.sleep(0.1)
@@ -344,6 +349,8 @@ def main(argv=None) -> int:
     p.add_argument("--config", "-c", default=str(REPO / "config" / "box-5cam.toml"))
     p.add_argument("--oracle", action="store_true", help="the simulator's truth as detector (less CPU)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--faults", type=lambda s: s.split(","), default=list(FAULTS),
+                   help=f"comma-separated fault kinds (default all: {','.join(FAULTS)})")
     p.add_argument("--json", help="also write the report here")
     args = p.parse_args(argv)
     soak = Soak(args)
