@@ -82,7 +82,9 @@ def cmd_watch(args) -> int:
 def watch_identity(args, cfg, endpoints: list[str]) -> tuple[ZenohTls, ZenohAuth]:
     """watch's TLS and user/password from its flags; for tls/ endpoints the CA defaults to the config's."""
     def path(value: str | None) -> str:          # a flag's path is the shell's, not the config's
-        return value if not value or value.startswith(CREDENTIAL) else str(Path(value).resolve())
+        if not value:
+            return ""
+        return value if value.startswith(CREDENTIAL) else str(Path(value).resolve())
 
     cert, key = path(args.tls_cert), path(args.tls_key)
     if bool(cert) != bool(key):

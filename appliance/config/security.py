@@ -55,14 +55,16 @@ class ZenohAuth(Strict):
 class ZenohAcl(Strict):
     enabled: bool = Field(False, description=(
         "Zenoh access control on this daemon's listener, deny by default: displays may subscribe to "
-        "views, pose and stats and ask status; operators may also put control; nobody else may "
-        "put anything under <prefix>/<box>. Needs identities: zenoh.tls.mtls or zenoh.auth.users_file"))
+        "views, pose, stats and session and ask status; operators may also put control; nobody may "
+        "put anything else under <prefix>/<box>. Needs identities: zenoh.tls.mtls or "
+        "zenoh.auth.users_file"))
     operators: list[str] = Field([], description=(
-        "who may put <prefix>/<box>/control (move or add viewpoints): certificate common names "
-        "(mTLS) or user names (user/password); an operator may view as well"))
+        "who may put <prefix>/<box>/control (move or add viewpoints) and session/control (start "
+        "and stop a training session): certificate common names (mTLS) or user names "
+        "(user/password); an operator may view as well"))
     displays: list[str] = Field([], description=(
-        "who may subscribe to the views, pose and stats and query status, by common name or user "
-        "name; empty: every node that got through TLS or user/password"))
+        "who may subscribe to the views, pose, stats and session and query status, by common name "
+        "or user name; empty: every node that got through TLS or user/password"))
 
     @field_validator("operators", "displays")
     @classmethod

@@ -14,8 +14,9 @@ gets something wrong without a word, the check is here, and the error names the 
   CA a private site CA's certificate is refused: a TLS connector must name ``zenoh.tls.ca``.
 
 The access control is the daemon's, on its listener (deny by default). Displays may subscribe
-to anything under ``<p>/<box>`` but are sent only views, pose and stats, may ask status and
-declare their display token; operators may also put control; nobody may put anything else
+to anything under ``<p>/<box>`` but are sent only views, pose, stats and session, may ask status
+and declare their display token; operators may also put control and session/control (start and
+stop a training session); nobody may put anything else
 under the box's keys, so no other node can publish a pose or view that a display would take
 for the box's. Behind a router (``mode = "client"``) the daemon sees only the router, so the
 rules belong on the router.
@@ -165,9 +166,9 @@ def _tls(link: dict, cfg: Zenoh, listen: list[str], connect: list[str], resolve)
             why = ("mutual TLS checks every client certificate against it" if t.mtls else
                    "a connector trusts only public WebPKI roots without it and refuses the "
                    "site's router")
+            alt = " (or zenoh.tls.mtls = false for server-only TLS on a listener)" if t.mtls and listen else ""
             raise ConfigError(f"zenoh.tls.ca: empty: the site CA's certificate (PEM) is needed, {why}; "
-                              f"set zenoh.tls.ca (or zenoh.tls.mtls = false for server-only TLS on a "
-                              f"listener)")
+                              f"set zenoh.tls.ca{alt}")
     if t.ca:
         tls["root_ca_certificate"] = _pem(secret_path(t.ca, "tls.ca", resolve), "tls.ca", "cert")
     need_own = bool(listen) or (t.mtls and bool(connect))
@@ -286,14 +287,14 @@ def _acl(cfg: Zenoh, listen: list[str], base: str | None) -> dict:
              ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"], ["**"]),
         rule("display_asks_status", "ingress", ["query"], ["status"]),
         rule("display_token", "ingress", ["liveliness_token"], ["display/*"]),
-        rule("box_publishes", "egress", ["put"], ["view/**", "pose", "stats"]),
+        rule("box_publishes", "egress", ["put"], ["view/**", "pose", "stats", "session"]),
         rule("box_answers_status", "egress", ["reply", "declare_queryable"], ["status"]),
         rule("box_alive", "egress", ["liveliness_token"], ["alive"]),
         rule("box_counts_displays", "egress", ["declare_liveliness_subscriber"], ["display/*"]),
     ]
     control_rules = [
-        rule("operator_puts_control", "ingress", ["put"], ["control"]),
-        rule("box_takes_control", "egress", ["declare_subscriber"], ["control"]),
+        rule("operator_puts_control", "ingress", ["put"], ["control", "session/control"]),
+        rule("box_takes_control", "egress", ["declare_subscriber"], ["control", "session/control"]),
     ]
     operators = subjects("operators", acl.operators) if acl.operators else []
     displays = subjects("displays", acl.displays)
