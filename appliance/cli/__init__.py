@@ -10,6 +10,7 @@ from drivers.source import SourceError
 
 from appliance import report_file
 from appliance.cli.bench_eval import register_bench_detector, register_bench_pipeline, register_eval_reconstruction
+from appliance.cli.background import register as register_background
 from appliance.cli.calibrate import register as register_calibrate
 from appliance.cli.common import training_venv, with_config
 from appliance.cli.display import register_display
@@ -234,6 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
     register_eval_reconstruction(sub)
     register_bench_pipeline(sub)
     register_record(sub)
+    register_background(sub)
     register_display(sub)
     return p
 

@@ -16,6 +16,7 @@ from appliance.tomlfile import read_toml
 from appliance.config.base import Strict
 from appliance.config.cameras import Calibration, FakeSource, ReplaySource, Sim, Source, UsbArray, V4L2Camera, V4L2Source
 from appliance.config.models import Detector, Pipeline, Reconstruct, Render, Viewpoint, Zenoh
+from appliance.config.background import Background
 from appliance.config.score import Cup, Score
 from appliance.config.display import Display
 
@@ -38,6 +39,9 @@ class ApplianceConfig(Strict):
     render: Render = Field(Render(), description="the novel views rendered and published")
     zenoh: Zenoh = Field(Zenoh(), description="the Zenoh session the views, poses and stats go out on")
     pipeline: Pipeline = Field(Pipeline(), description="the loop's budget, waits and statistics")
+    background: Background = Field(Background(), description=(
+        "`appliance background capture`: the box reconstructed from its own views into the mesh "
+        "render.background names"))
     score: Score = Field(Score(), description=(
         "training sessions: the task's cups, the rules of its events, the motion metrics (docs/scoring.md)"))
     display: Display = Field(Display(), description=(

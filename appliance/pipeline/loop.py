@@ -29,6 +29,7 @@ from appliance.publish.messages import pose_message
 from appliance.publish.publisher import Publisher
 from appliance.reconstruct.reconstructor import Reconstruction, Reconstructor
 from appliance.render.novel import NovelViews, load_background
+from appliance.render.background_file import BackgroundFile
 from appliance.pipeline.build import build_detector, build_rig, build_source, check_rig, viewpoint_bounds
 from appliance.publish.schema import FrameMeta, StatsMessage
 from appliance.pipeline.stats import Degrader, LoopStats
@@ -165,7 +166,12 @@ class Pipeline:
             self._fault("render", exc)
             self.stop.set()
             return
+        # a new background file (appliance background capture) is drawn without a restart
+        background = BackgroundFile(self.cfg.render.background, self.cfg.resolve)
         while not self.stop.is_set():
+            mesh = background.poll()
+            if mesh is not None:
+                self.novel.set_background(mesh)
             item = self.scenes.get(timeout=0.5)
             if item is None:
                 continue

@@ -31,6 +31,7 @@ from appliance.logs import Throttled, fields
 from appliance.render.gl import create_context
 from appliance.reconstruct.reconstructor import Reconstruction
 from appliance.geometry.rig import Camera
+from appliance.render.lens import LensWarp
 from appliance.render.renderer import Renderer
 from appliance.geometry.viewpoint import intrinsics, look_at
 from appliance.render.scene import Bean, Grasper, Look, Scene
@@ -115,6 +116,17 @@ class NovelViews:
         self._renderers: dict[tuple[int, int], Renderer] = {}
         self._static: dict[str, tuple[tuple, object]] = {}  # viewpoint -> (its pose and size, box layer)
         self._frame = 0
+        self._lenses: dict[str, LensWarp] = {}   # real camera -> its lens maps
+
+    def set_background(self, mesh: trimesh.Trimesh | None) -> None:
+        """Draw ``mesh`` as the box from the next frame on (None: the simulated box). Call it from
+        the thread that renders (the GL context's)."""
+        self.background = mesh
+        for r in self._renderers.values():
+            r.set_background(mesh)
+        for _, layer in self._static.values():
+            layer.release()
+        self._static.clear()
 
     def _renderer(self, w: int, h: int) -> Renderer:
         if (w, h) not in self._renderers:
@@ -213,14 +225,24 @@ class NovelViews:
     def backproject(self, rec: Reconstruction, cameras: list[Camera], images: list[np.ndarray | None],
                     alpha: float = 0.6) -> list[tuple[str, np.ndarray]]:
         """The paper's Fig. 6: the reconstruction rendered from each real camera, blended
-        over that camera's image where a tool or bean was drawn."""
+        over that camera's image where a tool or bean was drawn, through the camera's lens
+        (its distortion: ``render/lens.py``)."""
         scene = scene_from_reconstruction(rec)
         out = []
         for cam, img in zip(cameras, images):
             if img is None:
                 continue
-            view = self._renderer(*cam.size).render(scene, cam, self.look, draw_box=False)
-            fg = (view.ids > 0)[..., None]
-            blend = cv2.addWeighted(img, 1 - alpha, view.image, alpha, 0)
+            lens = self._lens(cam)
+            view = self._renderer(*lens.canvas.size).render(scene, lens.canvas, self.look, draw_box=False)
+            drawn, ids = lens.apply(view.image, view.ids)
+            fg = (ids > 0)[..., None]
+            blend = cv2.addWeighted(img, 1 - alpha, drawn, alpha, 0)
             out.append((cam.name, np.where(fg, blend, img)))
         return out
+
+    def _lens(self, cam: Camera) -> LensWarp:
+        """The lens maps of a real camera, made once (a recalibrated camera gets new ones)."""
+        lens = self._lenses.get(cam.name)
+        if lens is None or lens.camera is not cam:
+            lens = self._lenses[cam.name] = LensWarp(cam)
+        return lens

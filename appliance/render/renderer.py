@@ -7,6 +7,10 @@ and keypoint visibility follow.
 
 Id buffer values: 0 nothing, 1 box, 2 cup, 10 + 10 t + part for grasper t
 (part 0 shaft, 1 wrist, 2 jaws, 3 marker band, 4 jaw tips), 100 + b for bean b.
+
+A background mesh with colours of its own (a texture, or vertex colours, e.g. one
+``appliance background capture`` wrote) is drawn as photographed: its colours
+already hold the box's light, so it is not lit again. One without is shaded grey.
 """
 from __future__ import annotations
 
@@ -30,22 +34,23 @@ PART_SHAFT, PART_WRIST, PART_JAW, PART_MARKER, PART_TIP = 0, 1, 2, 3, 4
 _VS = """
 #version 330
 uniform mat4 mvp; uniform mat4 model; uniform mat3 nmat;
-in vec3 in_pos; in vec3 in_normal; in vec2 in_uv;
-out vec3 v_pos; out vec3 v_n; out vec2 v_uv;
+in vec3 in_pos; in vec3 in_normal; in vec2 in_uv; in vec3 in_color;
+out vec3 v_pos; out vec3 v_n; out vec2 v_uv; out vec3 v_color;
 void main() {
   vec4 w = model * vec4(in_pos, 1.0);
-  v_pos = w.xyz; v_n = nmat * in_normal; v_uv = in_uv;
+  v_pos = w.xyz; v_n = nmat * in_normal; v_uv = in_uv; v_color = in_color;
   gl_Position = mvp * vec4(in_pos, 1.0);
 }"""
 _FS = """
 #version 330
 uniform vec3 color; uniform bool use_tex; uniform sampler2D tex;
 uniform vec3 light_dir; uniform vec3 eye; uniform float intensity; uniform float ambient;
-uniform float shininess; uniform float obj_id;
-in vec3 v_pos; in vec3 v_n; in vec2 v_uv;
+uniform float shininess; uniform float obj_id; uniform bool use_vcolor; uniform bool unlit;
+in vec3 v_pos; in vec3 v_n; in vec2 v_uv; in vec3 v_color;
 layout(location = 0) out vec4 f_color; layout(location = 1) out float f_id;
 void main() {
-  vec3 base = use_tex ? texture(tex, v_uv).rgb : color;
+  vec3 base = use_tex ? texture(tex, v_uv).rgb : (use_vcolor ? v_color : color);
+  if (unlit) { f_color = vec4(base, 1.0); f_id = obj_id / 255.0; return; }
   vec3 n = normalize(v_n);
   vec3 to_eye = normalize(eye - v_pos);
   if (dot(n, to_eye) < 0.0) n = -n;
@@ -62,10 +67,12 @@ void main() {
 
 @dataclass(frozen=True)
 class View:
-    """One rendered view: image (H, W, 3) uint8 BGR, ids (H, W) uint8."""
+    """One rendered view: image (H, W, 3) uint8 BGR, ids (H, W) uint8; depth (H, W) float32 mm
+    along the camera's z, NaN where nothing was drawn (only when asked for: ``render(depth=True)``)."""
 
     image: np.ndarray
     ids: np.ndarray
+    depth: np.ndarray | None = None
 
     def tool_mask(self, t: int) -> np.ndarray:
         lo = ID_TOOL0 + 10 * t
@@ -80,7 +87,10 @@ class View:
         return self.ids == ID_BEAN0 + b
 
 
-def gl_projection(K: np.ndarray, width: int, height: int, near: float = 2.0, far: float = 2000.0):
+NEAR_MM, FAR_MM = 2.0, 2000.0
+
+
+def gl_projection(K: np.ndarray, width: int, height: int, near: float = NEAR_MM, far: float = FAR_MM):
     """OpenCV intrinsics -> GL projection. Pixel centres: OpenCV's integer (u, v) is
     the centre of pixel u, hence the half-pixel shift."""
     fx, fy, s, cx, cy = K[0, 0], K[1, 1], K[0, 1], K[0, 2] + 0.5, K[1, 2] + 0.5
@@ -111,10 +121,32 @@ class Renderer:
         for name in ("shaft", "marker_band", "wrist", "jaw", "jaw_tip", "bean", "cup", "floor", "walls"):
             self._vaos[name] = self._upload(getattr(meshes, name)())
         self.background = None
+        self._background_tex: moderngl.Texture | None = None
+        self._background_vcolor = False
         if background is not None:
-            self._vaos["background"] = self._upload(background)
-            self.background = background
+            self.set_background(background)
         self._floors: dict[int, moderngl.Texture] = {}
+
+    def set_background(self, mesh: trimesh.Trimesh | None) -> None:
+        """Draw ``mesh`` (rig frame, mm) instead of the simulated box from now on; None: the box.
+        Its texture or vertex colours are drawn as photographed."""
+        old = self._vaos.pop("background", None)
+        if old is not None:
+            old.release()
+        if self._background_tex is not None:
+            self._background_tex.release()
+        self.background, self._background_tex, self._background_vcolor = None, None, False
+        if mesh is None:
+            return
+        self._vaos["background"] = self._upload(mesh)
+        image = mesh_texture(mesh)
+        if image is not None:
+            h, w = image.shape[:2]
+            tex = self.ctx.texture((w, h), 3, np.ascontiguousarray(image[::-1]).tobytes())
+            tex.build_mipmaps()
+            self._background_tex = tex
+        self._background_vcolor = image is None and mesh_corner_colors(mesh) is not None
+        self.background = mesh
 
     def _upload(self, mesh: trimesh.Trimesh) -> moderngl.VertexArray:
         if len(mesh.faces) == 0:
@@ -123,10 +155,13 @@ class Renderer:
         pos = mesh.vertices[f]
         nrm = mesh.vertex_normals[f]
         uv = getattr(mesh.visual, "uv", None)
-        uv = np.zeros((len(f), 2)) if uv is None else np.asarray(uv)[f]
-        data = np.hstack([pos, nrm, uv]).astype("f4")
+        uv = np.zeros((len(f), 2)) if uv is None or len(uv) != len(mesh.vertices) else np.asarray(uv)[f]
+        rgb = mesh_corner_colors(mesh)
+        rgb = np.ones((len(f), 3)) if rgb is None else rgb
+        data = np.hstack([pos, nrm, uv, rgb]).astype("f4")
         vbo = self.ctx.buffer(data.tobytes())
-        return self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 2f", "in_pos", "in_normal", "in_uv")])
+        return self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 2f 3f", "in_pos", "in_normal", "in_uv",
+                                                  "in_color")])
 
     def _floor_texture(self, kind: int) -> moderngl.Texture:
         kind %= N_FLOORS
@@ -138,7 +173,8 @@ class Renderer:
         return self._floors[kind]
 
     def _draw_mesh(self, name: str, model: np.ndarray, vp: np.ndarray, color, obj_id: int,
-              shininess: float = 0.0, tex: moderngl.Texture | None = None) -> None:
+              shininess: float = 0.0, tex: moderngl.Texture | None = None, vcolor: bool = False,
+              unlit: bool = False) -> None:
         p = self.prog
         p["mvp"].write((vp @ model).T.astype("f4").tobytes())
         p["model"].write(model.T.astype("f4").tobytes())
@@ -146,6 +182,8 @@ class Renderer:
         p["nmat"].write(nmat.T.astype("f4").tobytes())
         p["color"].value = tuple(float(c) for c in color)
         p["use_tex"].value = tex is not None
+        p["use_vcolor"].value = vcolor
+        p["unlit"].value = unlit
         if tex is not None:
             tex.use(0)
             p["tex"].value = 0
@@ -165,18 +203,24 @@ class Renderer:
         return fbo
 
     def render(self, scene: Scene, camera: Camera, look: Look = Look(),
-               draw_box: bool = True, static: moderngl.Framebuffer | None = None) -> View:
+               draw_box: bool = True, static: moderngl.Framebuffer | None = None,
+               depth: bool = False) -> View:
         """Render ``scene`` as seen by ``camera`` (its K, R, t; its size must match). ``static``:
         a ``static_layer`` of this camera and look to draw the moving parts over (the box's
-        pixels then read id 0)."""
+        pixels then read id 0). ``depth``: also read the depth buffer back (``View.depth``).
+        The camera is drawn as a pinhole: its lens distortion is not applied here."""
         self._draw(scene, camera, look, draw_box, self.fbo, static)
         finish()
         h, w = self.height, self.width
         rgb = np.frombuffer(self.fbo.read(components=3, attachment=0), np.uint8).reshape(h, w, 3)
         ids = np.frombuffer(self.fbo.read(components=1, attachment=1), np.uint8).reshape(h, w)
+        z = None
+        if depth:
+            d = np.frombuffer(self.fbo.read(components=1, attachment=-1, dtype="f4"), np.float32).reshape(h, w)
+            z = linear_depth(cv2.flip(d, 0))
         # GL's rows run bottom-up and it reads RGB: OpenCV turns both without the GIL (numpy's
         # strided copy held it for 2 ms a 640x480 view, stalling the detect thread)
-        return View(cv2.cvtColor(cv2.flip(rgb, 0), cv2.COLOR_RGB2BGR), cv2.flip(ids, 0))
+        return View(cv2.cvtColor(cv2.flip(rgb, 0), cv2.COLOR_RGB2BGR), cv2.flip(ids, 0), z)
 
     def _draw(self, scene: Scene, camera: Camera, look: Look, draw_box: bool,
               fbo: moderngl.Framebuffer, static: moderngl.Framebuffer | None = None) -> None:
@@ -207,7 +251,9 @@ class Renderer:
         eye4 = np.eye(4)
         if draw_box:
             if self.background is not None:
-                self._draw_mesh("background", eye4, vp, (0.6, 0.6, 0.6), ID_BOX)
+                captured = self._background_tex is not None or self._background_vcolor
+                self._draw_mesh("background", eye4, vp, (0.6, 0.6, 0.6), ID_BOX, tex=self._background_tex,
+                                vcolor=self._background_vcolor, unlit=captured)
             else:
                 self._draw_mesh("floor", eye4, vp, (1, 1, 1), ID_BOX,
                            tex=self._floor_texture(look.floor_texture))
@@ -234,7 +280,42 @@ class Renderer:
                 self._draw_mesh("marker_band", T, vp, look.marker_color, base + PART_MARKER, shininess=10)
 
     def release(self) -> None:
+        self.set_background(None)
         self.fbo.release()
         self._ids_fbo.release()
         for v in self._vaos.values():
             v.release()
+
+
+def linear_depth(window_depth: np.ndarray, near: float = NEAR_MM, far: float = FAR_MM) -> np.ndarray:
+    """GL window depth (H, W) in [0, 1] -> depth along the camera's z (mm), NaN where cleared (1)."""
+    zn = 2.0 * window_depth.astype(np.float64) - 1.0
+    with np.errstate(divide="ignore"):
+        z = 2.0 * far * near / ((far + near) - zn * (far - near))
+    z[window_depth >= 1.0] = np.nan
+    return z.astype(np.float32)
+
+
+def mesh_texture(mesh: trimesh.Trimesh) -> np.ndarray | None:
+    """(H, W, 3) uint8 RGB: the mesh's colour texture (row 0 the top, uv v = 1), or None."""
+    visual = mesh.visual
+    if getattr(visual, "kind", None) != "texture" or getattr(visual, "uv", None) is None:
+        return None
+    material = getattr(visual, "material", None)
+    image = getattr(material, "baseColorTexture", None)
+    if image is None:
+        image = getattr(material, "image", None)
+    if image is None:
+        return None
+    return np.asarray(image.convert("RGB"), np.uint8)
+
+
+def mesh_corner_colors(mesh: trimesh.Trimesh) -> np.ndarray | None:
+    """(F * 3, 3) float RGB in [0, 1] at each face's corners, in ``faces.reshape(-1)`` order, from
+    the mesh's vertex or face colours; None where it carries neither."""
+    kind = getattr(mesh.visual, "kind", None)
+    if kind == "vertex":
+        return np.asarray(mesh.visual.vertex_colors, float)[mesh.faces.reshape(-1), :3] / 255.0
+    if kind == "face":
+        return np.repeat(np.asarray(mesh.visual.face_colors, float)[:, :3] / 255.0, 3, axis=0)
+    return None

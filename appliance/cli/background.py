@@ -1,0 +1,77 @@
+"""`appliance background capture` and `appliance eval render`: the box from its own views."""
+from __future__ import annotations
+
+import json
+
+from appliance import report_file
+from appliance.cli.common import subcommand_group, with_config
+from appliance.config import load_config
+
+
+def cmd_background_capture(args) -> int:
+    from appliance.tools.background import capture
+
+    cfg = load_config(args.config)
+    if args.frames:
+        cfg = cfg.model_copy(update={"background": cfg.background.model_copy(update={"frames": args.frames})})
+    path, cap, t = capture(cfg, args.out, detect_tools=not args.tools_out,
+                           progress=None if args.quiet else (lambda m: print(m, flush=True)))
+    print(f"wrote {path}: {len(cap.mesh.faces)} triangles from {len(cap.cameras)} views in {t['total']:.1f} s "
+          f"(frame sets {t['frames']:.1f} s, stereo and mesh {t['reconstruct']:.1f} s)")
+    return 0
+
+
+def cmd_eval_render(args) -> int:
+    from appliance.lab.render_quality import evaluate, figure, format_row
+
+    cfg = load_config(args.config)
+    report_file.prepare(args.out)
+    if args.figure:
+        report_file.prepare(args.figure, "figure", "background.png")
+    report, cap = evaluate(cfg, from_source=args.from_source, progress=lambda m: print(m, flush=True))
+    print(f"leave one out ({report['images']}):")
+    print(format_row(report["leave_one_out"]["mean"]))
+    a = report["all_views"]
+    print(f"captured from all {len(report['views'])} views in {a['capture_s']:.1f} s, {a['triangles']} triangles, "
+          "scored in its own views:")
+    for row in a["views"]:
+        print(format_row(row))
+    print(format_row(a["mean"]))
+    if args.figure:
+        figure(cfg, cap.mesh, args.figure)
+        print(f"wrote {args.figure}")
+    if args.out:
+        report_file.write(args.out, json.dumps(report, indent=1) + "\n")
+    return 0
+
+
+def register(sub) -> None:
+    """``background capture`` and ``eval render`` on the top-level subparsers ``sub``."""
+    b = sub.add_parser("background", help="the box's background mesh, reconstructed from the cameras",
+                       description="the box's background mesh, reconstructed from the cameras")
+    bsub = b.add_subparsers(dest="background_command", required=True, metavar="ACTION")
+    c = with_config(bsub.add_parser(
+        "capture", help="reconstruct the box from a few frame sets (tools masked out) into a GLB mesh",
+        description="Take background.frames synced frame sets from the config's source, mask out the "
+                    "graspers the detector finds, reconstruct the box by multi-view stereo over the "
+                    "calibrated views and write one textured mesh (rig frame, mm). A running daemon "
+                    "whose render.background names the file draws it within a second."))
+    c.add_argument("--out", help="the .glb to write (default: the file render.background names)")
+    c.add_argument("--frames", type=int, default=0, help="frame sets to take (default: background.frames)")
+    c.add_argument("--tools-out", action="store_true",
+                   help="the tools are out of the box: take the frames as they are, detect nothing")
+    c.add_argument("--quiet", action="store_true")
+    c.set_defaults(func=cmd_background_capture)
+
+    ev = subcommand_group(sub, "eval", "evaluate parts of the appliance")
+    r = with_config(ev.add_parser(
+        "render", help="render quality, leave one view out: PSNR and SSIM against each camera's image",
+        description="For each camera: capture the background from the other views, render that camera's "
+                    "viewpoint, compare with its image (PSNR, SSIM; and the depth against the truth on "
+                    "the simulator)."))
+    r.add_argument("--from-source", action="store_true",
+                   help="the config's source with the tools masked, not the simulated box without tools")
+    r.add_argument("--figure", default="", help="also write a PNG: a novel view over the captured background "
+                                                "beside one over the true box")
+    r.add_argument("--out", default="", help="also write the numbers as JSON")
+    r.set_defaults(func=cmd_eval_render)
