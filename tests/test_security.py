@@ -375,3 +375,34 @@ def test_listening_beyond_loopback_without_tls_is_said(pki, caplog):
                 Publisher(Zenoh(listen=["tcp/192.0.2.1:7447"], insecure=insecure, prefix=PREFIX), BOX)
     levels = [r.levelno for r in caplog.records if "without TLS" in r.getMessage()]
     assert levels == [logging.WARNING, logging.INFO]
+
+
+def test_doctor_says_how_the_network_is_secured(pki, tmp_path):
+    from appliance.tools.doctor.checks import FAIL, PASS, WARN
+    from appliance.tools.doctor.system import _security
+
+    def check(zenoh: dict):
+        return _security(parse_config({"zenoh": zenoh}))
+
+    c = check({})
+    assert (c.status, c.detail) == (PASS, "loopback only, so reachable from this host alone (no TLS, "
+                                          "no authentication, no access control)")
+    c = check({"listen": ["tcp/0.0.0.0:7447"]})
+    assert c.status == WARN and c.detail.startswith("listens on tcp/0.0.0.0:7447 without TLS: anyone")
+    assert c.fix.startswith("set [zenoh.tls] and [zenoh.acl]")
+    c = check({"listen": ["tcp/0.0.0.0:7447"], "insecure": True})
+    assert (c.status, c.detail) == (PASS, "zenoh: listens on tcp/0.0.0.0:7447 without TLS, as "
+                                          "zenoh.insecure = true says is meant")
+    box = {"ca": str(pki / "ca.pem"), "cert": str(pki / "box0.pem"), "key": str(pki / "box0.key")}
+    # the test certificates are good for 2 days: a warning 30 days ahead
+    c = check({"listen": ["tls/0.0.0.0:7447"], "tls": box,
+               "acl": {"enabled": True, "operators": ["display-op"]}})
+    assert c.status == WARN, c
+    assert c.detail == ("mutual TLS, access control (1 operator, displays: any authenticated): "
+                        "zenoh.tls.cert expires in 1 day; zenoh.tls.ca expires in 1 day")
+    c = check({"listen": ["tls/0.0.0.0:7447"], "tls": {**box, "mtls": False}})
+    assert c.status == WARN and "any node that reaches tls/0.0.0.0:7447 may connect" in c.detail
+    c = check({"listen": ["tls/0.0.0.0:7447"], "tls": box})
+    assert "any node with a site certificate or account may move viewpoints" in c.detail
+    c = check({"listen": ["tls/0.0.0.0:7447"], "tls": {**box, "key": str(pki / "nope.key")}})
+    assert c.status == FAIL and c.detail == f"zenoh.tls.key: {pki / 'nope.key'} does not exist or is not a file"

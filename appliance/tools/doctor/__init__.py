@@ -4,7 +4,8 @@ Every check gives ``pass``, ``warn`` or ``fail`` (``skip`` when a check it
 needs failed first: it changes nothing), a one-line detail and a one-line fix.
 Exit code: 0 all pass, 1 some warning, 2 some failure. The checks follow the
 data: cameras -> frames -> exposure -> sync -> calibration -> model -> EGL ->
-Zenoh -> disk, so the three ways a box goes dark stay apart:
+Zenoh (session, displays, security) -> disk, so the three ways a box goes dark
+stay apart:
 
 - no cameras:               ``cameras`` fails ("no cameras found");
 - cameras but no frames:    ``cameras`` passes, ``frames`` fails;
@@ -23,7 +24,7 @@ from appliance.tools.doctor.checks import (BLACK, BPE_FAIL_PX, BPE_SETS, BPE_WAR
                      DISPLAY_WAIT_S, EXIT_CODES, FAIL, PASS, RATE_FAIL, RATE_WARN, SATURATED, SKIP,
                      SPEED_RUNS, WARN, Capture, Check)
 from appliance.tools.doctor.model import _model
-from appliance.tools.doctor.system import _disk, _egl, _zenoh, recording_dir
+from appliance.tools.doctor.system import _disk, _egl, _security, _zenoh, recording_dir
 
 __all__ = ["BLACK", "BPE_FAIL_PX", "BPE_SETS", "BPE_WARN_PX", "DISK_FAIL_BYTES", "DISK_WARN_BYTES",
            "DISPLAY_WAIT_S", "EXIT_CODES", "FAIL", "PASS", "RATE_FAIL", "RATE_WARN", "SATURATED", "SKIP",
@@ -84,6 +85,7 @@ def diagnose(cfg: ApplianceConfig, frames: int = 30, source=None, clip=None) -> 
     checks.append(_guard("egl", _egl))
     zen = _guard("zenoh", _zenoh, cfg)
     checks += zen if isinstance(zen, list) else [zen]
+    checks.append(_guard("zenoh.security", _security, cfg))
     checks.append(_guard("disk", _disk))
     return checks
 

@@ -1,12 +1,15 @@
 """The system checks: off-screen OpenGL through EGL, the Zenoh session on the configured
-endpoints (or the running appliance holding them) and the displays subscribed to it, and the
-free, writable disk where recordings go.
+endpoints (or the running appliance holding them), how the network is secured (TLS, identities,
+access control, certificates that expire) and the displays subscribed to it, and the free,
+writable disk where recordings go.
 """
 from __future__ import annotations
 
 import os
 import shutil
+import subprocess
 import time
+from datetime import datetime, timezone
 from pathlib import Path
 
 from appliance.tools import doctor as _pkg   # DISPLAY_WAIT_S is read from the package at call time (tests patch it)
@@ -46,7 +49,7 @@ def _zenoh(cfg: ApplianceConfig) -> list[Check]:
     z = cfg.zenoh
     where = f"{z.mode}, listen {list(z.listen) if z.mode == 'peer' else []}, connect {list(z.connect)}"
     try:
-        pub = Publisher(z, cfg.box)
+        pub = Publisher(z, cfg.box, resolve=cfg.resolve)
     except ConfigError as exc:
         if "already in use" in str(exc):
             return _zenoh_running(cfg, str(exc))
@@ -92,6 +95,78 @@ def _zenoh_running(cfg: ApplianceConfig, error: str) -> list[Check]:
     return [Check("zenoh", FAIL, error, "stop the program that listens there (`ss -ltnp`) or choose "
                   "another port in zenoh.listen"),
             Check("zenoh.displays", SKIP, "no session")]
+
+
+CERT_WARN_DAYS = 30
+
+
+def _security(cfg: ApplianceConfig) -> Check:
+    """How the Zenoh network is secured: exposed without TLS (warn), TLS but anyone with a site
+    certificate may control (warn), certificates that expire within CERT_WARN_DAYS."""
+    from appliance.errors import ConfigError
+    from appliance.publish.security import describe, exposure, identities, is_loopback, secret_path
+    from appliance.publish.publisher import zenoh_config
+
+    z = cfg.zenoh
+    what = describe(z)
+    data = {"security": what, "tls": z.tls.enabled, "acl": z.acl.enabled}
+    try:
+        zenoh_config(z, cfg.resolve, f"{z.prefix}/{cfg.box}")
+    except ConfigError as exc:
+        return Check("zenoh.security", FAIL, str(exc), "fix [zenoh] in the config (README: Securing the "
+                     "operating-room network)", data)
+    open_text = exposure(z)
+    if open_text:
+        if z.insecure:
+            return Check("zenoh.security", PASS, f"{open_text.split(': anyone', 1)[0]}, as "
+                         f"zenoh.insecure = true says is meant", data=data)
+        return Check("zenoh.security", WARN, open_text.removeprefix("zenoh: "),
+                     "set [zenoh.tls] and [zenoh.acl] (README: Securing the operating-room network), "
+                     "or listen on tcp/127.0.0.1 only", data)
+    listen = list(z.listen) if z.mode == "peer" else []
+    beyond = [ep for ep in (*listen, *z.connect) if not is_loopback(ep)]
+    if not beyond:
+        return Check("zenoh.security", PASS, f"loopback only, so reachable from this host alone ({what})",
+                     data=data)
+    problems: list[tuple[str, str, str]] = []          # (status, what is wrong, the fix)
+    if listen and not identities(z):
+        problems.append((WARN, f"encrypted, but any node that reaches {', '.join(listen)} may connect, "
+                         f"move viewpoints and publish poses",
+                         "set zenoh.tls.mtls = true or zenoh.auth.users_file, and [zenoh.acl]"))
+    elif listen and not z.acl.enabled:
+        problems.append((WARN, "any node with a site certificate or account may move viewpoints and "
+                         "publish poses under this box's keys",
+                         "set [zenoh.acl] enabled = true with the operators who may control"))
+    for key in ("cert", "ca"):
+        value = getattr(z.tls, key)
+        days = _days_left(secret_path(value, f"tls.{key}", cfg.resolve)) if value else None
+        data[f"{key}_days_left"] = days
+        if days is not None and days < CERT_WARN_DAYS:
+            problems.append((FAIL if days < 0 else WARN,
+                             f"zenoh.tls.{key} " + ("has expired" if days < 0 else
+                                                    f"expires in {days} day{'s' if days != 1 else ''}"),
+                             "issue a new certificate from the site CA and restart the service"))
+    if not problems:
+        return Check("zenoh.security", PASS, what, data=data)
+    status = FAIL if any(p[0] == FAIL for p in problems) else WARN
+    return Check("zenoh.security", status, f"{what}: {'; '.join(p[1] for p in problems)}",
+                 "; ".join(dict.fromkeys(p[2] for p in problems)), data)
+
+
+def _days_left(pem) -> int | None:
+    """Days until the certificate ``pem`` expires (the openssl CLI; None when it cannot tell)."""
+    try:
+        out = subprocess.run(["openssl", "x509", "-noout", "-enddate", "-in", str(pem)],
+                             capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    if out.returncode != 0 or "notAfter=" not in out.stdout:
+        return None
+    try:                                  # notAfter=Dec 18 17:52:20 2026 GMT
+        end = datetime.strptime(out.stdout.split("=", 1)[1].strip(), "%b %d %H:%M:%S %Y %Z")
+    except ValueError:
+        return None
+    return int((end.replace(tzinfo=timezone.utc) - datetime.now(timezone.utc)).total_seconds() // 86400)
 
 
 def _displays(n: int) -> Check:
