@@ -13,6 +13,7 @@ from appliance.cli.bench_eval import register_bench_detector, register_bench_pip
 from appliance.cli.background import register as register_background
 from appliance.cli.calibrate import register as register_calibrate
 from appliance.cli.common import training_venv, with_config
+from appliance.cli.dataset import register as register_dataset
 from appliance.cli.display import register_display
 from appliance.cli.eval_detector import register as register_eval_detector
 from appliance.cli.tools import register_doctor, register_record, register_watch
@@ -95,36 +96,6 @@ def cmd_snapshot(args) -> int:
     return 0
 
 
-def cmd_dataset_synth(args) -> int:
-    from appliance.lab.dataset import synth
-
-    counts = synth(Path(args.out), args.images, seed=args.seed, val_images=args.val_images)
-    print(f"wrote {args.out}: {counts}")
-    return 0
-
-
-def cmd_dataset_relabel(args) -> int:
-    from appliance.lab.dataset import relabel
-
-    print(f"wrote {args.out}: {relabel(Path(args.src), Path(args.out))}")
-    return 0
-
-
-def cmd_dataset_crops(args) -> int:
-    from appliance.lab.dataset import head_crops
-
-    size = tuple(args.size) if args.size else (320, 256)
-    print(f"wrote {args.data}: {head_crops(Path(args.data), size=size, max_images=args.images, seed=args.seed)}")
-    return 0
-
-
-def cmd_dataset_order_jaws(args) -> int:
-    from appliance.lab.dataset import order_labels
-
-    print(f"ordered the jaws in {args.data}: {order_labels(Path(args.data))}")
-    return 0
-
-
 def cmd_train_head(args) -> int:
     training_venv("torch")
     from appliance.lab.train_head import train
@@ -175,27 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--time", type=float, default=2.0, help="time in the bean-drop clip, s")
     s.add_argument("--scale", type=float, default=0.5)
 
-    d = add("dataset", None, "make training data")
-    dsub = d.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")
-    ds = dsub.add_parser("synth", help="render an ST-Pose-style dataset (Ultralytics pose format)")
-    ds.add_argument("--out", required=True)
-    ds.add_argument("--images", type=int, default=3000)
-    ds.add_argument("--val-images", type=int, default=300)
-    ds.add_argument("--seed", type=int, default=0)
-    ds.set_defaults(func=cmd_dataset_synth)
-    dr = dsub.add_parser("relabel", help="rewrite grasper boxes as head boxes (datasets made before they were)")
-    dr.add_argument("--src", required=True)
-    dr.add_argument("--out", required=True)
-    dr.set_defaults(func=cmd_dataset_relabel)
-    dc = dsub.add_parser("crops", help="add native-resolution windows around grasper heads (for the refine pass)")
-    dc.add_argument("--data", required=True, help="dataset folder (its train split gets the crops)")
-    dc.add_argument("--images", type=int, default=None, help="at most this many crops")
-    dc.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="window size (default 320 256)")
-    dc.add_argument("--seed", type=int, default=0)
-    dc.set_defaults(func=cmd_dataset_crops)
-    do = dsub.add_parser("order-jaws", help="label jaw A as the tip left of the shaft axis (datasets made before)")
-    do.add_argument("--data", required=True)
-    do.set_defaults(func=cmd_dataset_order_jaws)
+    register_dataset(sub)
 
     t = add("train", cmd_train, "train the pose model (needs the [train] extra) and export ONNX")
     t.add_argument("--data", default="runs/dataset")

@@ -1,6 +1,7 @@
 """The simulated box trainer: scenes, trocar camera arrays, rendering and exact ground truth."""
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -8,6 +9,7 @@ import numpy as np
 from appliance.geometry.rig import Rig
 from appliance.render.renderer import ID_BEAN0, ID_TOOL0, Renderer, View
 from appliance.render.scene import Bean, Grasper, Look, Scene
+from appliance.sim.effects import CameraEffects
 from appliance.skeleton import KEYPOINTS
 
 VISIBLE, OCCLUDED, OUTSIDE = 2, 1, 0
@@ -59,15 +61,20 @@ def _visibility(uv: np.ndarray, view: View, ids_ok) -> np.ndarray:
 class Simulator:
     """Renders scenes through a rig and computes their ground truth."""
 
-    def __init__(self, rig: Rig, renderer: Renderer | None = None):
+    def __init__(self, rig: Rig, renderer: Renderer | None = None, effects: CameraEffects | None = None,
+                 seed: int = 0):
         self.rig = rig
         w, h = rig.cameras[0].size
         if any(tuple(c.size) != (w, h) for c in rig.cameras):
             raise ValueError("the simulator needs one image size for all cameras")
         self.renderer = renderer or Renderer(w, h)
+        self.effects = effects              # what the cameras do to the image (effects.py), or None
+        self.rng = np.random.default_rng(seed)
 
     def render(self, scene: Scene, look: Look = Look()) -> SimFrameSet:
         views = tuple(self.renderer.render(scene, cam, look) for cam in self.rig.cameras)
+        if self.effects is not None:
+            views = tuple(dataclasses.replace(v, image=self.effects.apply(v.image, v.ids, self.rng)) for v in views)
         return SimFrameSet(views, self.truth(scene, views), scene)
 
     def truth(self, scene: Scene, views) -> GroundTruth:
@@ -94,4 +101,4 @@ class Simulator:
 
 
 __all__ = ["Simulator", "SimFrameSet", "GroundTruth", "Renderer", "View", "Scene", "Grasper",
-           "Bean", "Look", "KEYPOINTS", "VISIBLE", "OCCLUDED", "OUTSIDE"]
+           "Bean", "Look", "CameraEffects", "KEYPOINTS", "VISIBLE", "OCCLUDED", "OUTSIDE"]
