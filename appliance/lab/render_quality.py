@@ -3,7 +3,8 @@
 For each real camera v: the background is captured from the other views only, rendered from
 v's viewpoint, and compared with v's own image: PSNR and SSIM over the whole image (where the
 capture has no surface the render is black and counts against it) and over the pixels the
-capture covers, with the covered fraction beside them. On the simulator, where the true box is
+capture covers (both images black outside them, so a hole costs the covered fraction, printed
+beside, and not every window at its edge as well). On the simulator, where the true box is
 known, also the depth the capture gives each pixel against the truth, over the floor in view of
 at least three capture cameras. The capture from every view is scored the same way in each of
 its own views.
@@ -117,8 +118,12 @@ def score_view(renderer: Renderer, cam: Camera, image: np.ndarray, mask: np.ndar
     """Render the renderer's background from ``cam`` (pinhole) and compare with ``image`` there."""
     view = renderer.render(Scene((), ()), pinhole(cam), depth=True)
     covered = np.isfinite(view.depth) & mask
+    # over what the capture covers, both images black elsewhere: a hole is the covered
+    # fraction's to report, not an edge in every window beside it
+    inside = np.where(covered[..., None], image, 0).astype(np.uint8)
+    drawn = np.where(covered[..., None], view.image, 0).astype(np.uint8)
     return {"psnr_db": psnr(view.image, image, mask), "ssim": ssim(view.image, image, mask),
-            "psnr_covered_db": psnr(view.image, image, covered), "ssim_covered": ssim(view.image, image, covered),
+            "psnr_covered_db": psnr(drawn, inside, covered), "ssim_covered": ssim(drawn, inside, covered),
             "covered": float(covered.sum() / max(1, mask.sum()))}, view
 
 
