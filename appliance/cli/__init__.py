@@ -111,7 +111,12 @@ def cmd_train(args) -> int:
     training_venv("ultralytics")
     from appliance.lab.train import export, sha256, train
 
-    best = train(Path(args.data), Path(args.run), hours=args.hours, epochs=args.epochs,
+    data = Path(args.data)
+    if "+" in args.data or args.ratio:          # several datasets, mixed by ratio (lab/mix.py)
+        from appliance.lab.mix import mix, parse
+
+        data = mix(parse(args.data, args.ratio), Path(args.run) / "data", seed=args.seed)
+    best = train(data, Path(args.run), hours=args.hours, epochs=args.epochs,
                  imgsz=args.imgsz, batch=args.batch, scale=args.scale, seed=args.seed,
                  init=Path(args.init) if args.init else None, lr0=args.lr0, kpt_channels=args.kpt_channels)
     if args.export:
@@ -149,7 +154,10 @@ def build_parser() -> argparse.ArgumentParser:
     register_dataset(sub)
 
     t = add("train", cmd_train, "train the pose model (needs the [train] extra) and export ONNX")
-    t.add_argument("--data", default="runs/dataset")
+    t.add_argument("--data", default="runs/dataset",
+                   help="dataset folder, or several joined by + (e.g. runs/real+runs/dataset), mixed by --ratio")
+    t.add_argument("--ratio", default=None, metavar="A:B",
+                   help="each dataset's share of the training images per epoch (default: by their sizes)")
     t.add_argument("--run", default="runs/train-t")
     t.add_argument("--hours", type=float, default=1.5, help="wall-clock training budget")
     t.add_argument("--epochs", type=int, default=100)
