@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from appliance.lab.labels_io import DatasetError, _read_simple_yaml, write_data_yaml
+from appliance.lab.labels_io import DatasetError, read_data_yaml, write_data_yaml
 from appliance.lab.mix import mix, parse
 
 
@@ -28,7 +28,7 @@ def test_shares_follow_the_ratio_repeating_the_small_set(tmp_path):
     assert by == {"real": 25, "synth": 75}
     assert set(Counter(p for p in lines if "/real/" in p).values()) == {5}       # each real image 5 times
     assert len(set(p for p in lines if "/synth/" in p)) == 75                    # 75 distinct synthetic ones
-    meta = _read_simple_yaml(out / "data.yaml")
+    meta = read_data_yaml(out / "data.yaml")
     assert meta["train"] == str((out / "train.txt").resolve())
     assert meta["val"] == str((real / "images" / "S4").resolve()) and meta["kpt_shape"] == [4, 3]
 

@@ -362,7 +362,7 @@ def read_yolo(src: Path, splits: list[str] | None = None) -> dict[str, list[Labe
     src = Path(src)
     yaml_path = src / "data.yaml"
     if yaml_path.exists():
-        meta = _read_simple_yaml(yaml_path)
+        meta = read_data_yaml(yaml_path)
         K = len(KEYPOINTS)
         if "kpt_shape" in meta and meta["kpt_shape"] != [K, 3]:
             raise DatasetError(f"{yaml_path}: kpt_shape {meta['kpt_shape']}, the skeleton needs [{K}, 3] "
@@ -381,7 +381,7 @@ def read_yolo(src: Path, splits: list[str] | None = None) -> dict[str, list[Labe
     return {s: read_split(src, s) for s in splits}
 
 
-def _read_simple_yaml(path: Path) -> dict:
+def read_data_yaml(path: Path) -> dict:
     """The top-level ``key: value`` lines of a data.yaml, values as JSON where they parse (our
     data.yaml files write them so; flow lists and plain strings of others read too)."""
     out: dict = {}

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from appliance.lab.labels_io import IMAGE_SUFFIXES, DatasetError, _read_simple_yaml, write_data_yaml
+from appliance.lab.labels_io import IMAGE_SUFFIXES, DatasetError, read_data_yaml, write_data_yaml
 
 
 def parse(data: str, ratio: str | None) -> list[tuple[Path, float]]:
@@ -36,7 +36,7 @@ def parse(data: str, ratio: str | None) -> list[tuple[Path, float]]:
 def train_images(data: Path) -> list[Path]:
     """A dataset's training images (its data.yaml's ``train``, default images/train)."""
     data = Path(data)
-    meta = _read_simple_yaml(data / "data.yaml") if (data / "data.yaml").exists() else {}
+    meta = read_data_yaml(data / "data.yaml") if (data / "data.yaml").exists() else {}
     train = Path(str(meta.get("train", "images/train")))
     folder = train if train.is_absolute() else data / train
     if folder.suffix == ".txt":
@@ -73,7 +73,7 @@ def mix(datasets: list[tuple[Path, float]], out: Path, images: int | None = None
     (out / "train.txt").write_text("\n".join(lines) + "\n")
     first = pools[0][0]
     if val is None:
-        meta = _read_simple_yaml(first / "data.yaml") if (first / "data.yaml").exists() else {}
+        meta = read_data_yaml(first / "data.yaml") if (first / "data.yaml").exists() else {}
         v = Path(str(meta.get("val", "images/S4")))
         val = v if v.is_absolute() else first / v
     (out / "data.yaml").unlink(missing_ok=True)
