@@ -7,7 +7,10 @@ CONFIG ?= config/box-5cam.toml
 setup:
 	bash deploy/bootstrap.sh
 
+# The display's web page comes up beside the daemon (its address is printed) and goes with it.
 run: setup
+	.venv/bin/appliance display --config $(CONFIG) & display=$$!; \
+	trap 'kill $$display 2>/dev/null' EXIT; \
 	.venv/bin/appliance run --config $(CONFIG) $(ARGS)
 
 test: setup

@@ -349,3 +349,36 @@ def test_operator_moves_are_paced_and_bounded(running):
     assert math.isclose(o.elevation_deg, MIN_ELEVATION_DEG, abs_tol=0.1)   # 100 x -5 deg: held at the floor
     vp = [t for t in texts if t["type"] == "viewpoint"]
     assert vp and vp[-1]["eye"] == list(last.eye)
+
+
+def test_the_gateway_starts_before_the_daemon_and_stops_without_it(tmp_path):
+    """Boot order in a room is not ours to choose: no daemon yet, the page says so; SIGTERM still stops it."""
+    import re
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    cfg = tmp_path / "box.toml"
+    cfg.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\nprefix = "{PREFIX}"\n')
+    proc = subprocess.Popen([str(Path(sys.executable).with_name("appliance")), "display", "--config", str(cfg),
+                             "--port", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        url = re.search(r"(http://127\.0\.0\.1:\d+)/", proc.stdout.readline()).group(1)
+
+        async def go():
+            async with aiohttp.ClientSession() as s:
+                health = await (await s.get(f"{url}/healthz")).json()
+            s, ws = await _session(url, {"box": "box0"})
+            _, texts = await _collect(ws, 0.5)
+            await s.close()
+            return health, texts
+        health, texts = asyncio.run(go())
+        assert health == {"zenoh": False, "browsers": 0, "boxes": {}}
+        assert texts[0]["type"] == "hello" and texts[0]["zenoh"] is False
+        assert {"type": "box", "box": "box0", "alive": False, "since": 0} in texts
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=10)
+    err = proc.stderr.read()
+    assert rc == 0 and "Traceback" not in err, err

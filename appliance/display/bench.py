@@ -345,7 +345,8 @@ def bench_daemon(config: Path, duration: float = 15.0, warmup: float = 3.0, log=
     data["zenoh"] = {**data.get("zenoh", {}), "mode": "peer", "listen": [endpoint], "connect": [],
                      "prefix": "easyvis-bench"}
     tmp = tempfile.mkdtemp(prefix="easyvis-bench-daemon-")
-    cfg_path = Path(config).resolve().parent / f".bench-display-{os.getpid()}.toml"   # relative paths keep working
+    # beside the original: its relative paths (../models/...) are relative to its folder
+    cfg_path = Path(config).resolve().parent / f".bench-display-{os.getpid()}.toml"
     cfg_path.write_text(tomli_w.dumps(data))
     daemon = subprocess.Popen([str(Path(sys.executable).with_name("appliance")), "run", "--config", str(cfg_path),
                                "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -81,6 +82,16 @@ def session_config(z: Zenoh) -> zenoh.Config:
     return conf
 
 
+def _settle(fut: asyncio.Future, result, exc) -> None:
+    if fut.cancelled():
+        if result is not None:
+            result.close()
+    elif exc is not None:
+        fut.set_exception(exc)
+    else:
+        fut.set_result(result)
+
+
 class Hub:
     """Zenoh in, asyncio out. Listeners (the browsers' connections) are called on the loop:
     ``on_frame(frame)``, ``on_message(box, dict)`` for pose, stats and box changes."""
@@ -105,9 +116,23 @@ class Hub:
 
     async def start(self) -> None:
         """Open the session (waiting, off the loop, for the daemon to answer), then subscribe."""
-        self._loop = asyncio.get_running_loop()
+        loop = self._loop = asyncio.get_running_loop()
         log.info("display: connecting to %s", ", ".join(self.endpoints))
-        s = await self._loop.run_in_executor(None, zenoh.open, self._conf)
+        opened: asyncio.Future = loop.create_future()
+
+        def open_() -> None:       # waits as long as the daemon is away: its own thread, left behind at exit
+            result, error = None, None
+            try:
+                result = zenoh.open(self._conf)
+            except Exception as exc:
+                error = exc
+            try:
+                loop.call_soon_threadsafe(_settle, opened, result, error)
+            except RuntimeError:        # the gateway stopped meanwhile
+                if result is not None:
+                    result.close()
+        threading.Thread(target=open_, name="zenoh-open", daemon=True).start()
+        s = await opened
         if self._closed:
             s.close()
             return

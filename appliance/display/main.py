@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import asyncio
+import faulthandler
 import logging
 import signal
 import sys
@@ -107,6 +108,7 @@ def run(cfg: ApplianceConfig, endpoints: list[str] | None = None, host: str | No
     from appliance.logs import setup_logging
 
     setup_logging()
+    faulthandler.register(signal.SIGUSR1)     # `kill -USR1 PID`: every thread's stack to stderr (the journal)
     gw = gateway_for(cfg, endpoints)
     asyncio.run(serve(cfg, gw, host or cfg.display.host, cfg.display.port if port is None else port, duration))
     return 0

@@ -314,7 +314,10 @@
     else if (linkDown) text = "NO SIGNAL: the display gateway is unreachable since " + hhmmss(state.linkDownSince) +
                               "; retrying";
     else if (!state.box) text = "no box chosen";
-    else if (state.alive === false) text = `${state.box} is not running (since ${hhmmss(state.aliveSince)})`;
+    else if (state.alive === false) {
+      text = `${state.box} is not running ` + (state.aliveSince ? `(since ${hhmmss(state.aliveSince)})`
+                                                                : "(no alive token seen from it)");
+    }
     else if (!state.stats || now - state.statsAt > 2500) {
       text = `${state.box}: no stats` + (state.statsAt ? " since " + hhmmss(state.statsAt) : " yet");
     } else {
