@@ -225,8 +225,8 @@ def test_no_signal_within_1s_and_back_after_restart(driver, gateway, box, shots)
     assert wait_for(lambda: no_signal_text(driver) is None and frames(driver) > n + 5, 5.0), \
         f"not live again 5 s after the restart: {no_signal_text(driver)}"
     print(f"no signal after {waited:.2f} s; live again {time.monotonic() - t_start:.2f} s after the restart")
-    assert "box0 ·" in wait_for(lambda: driver.find_element(By.ID, "health").text if "frame sets/s" in
-                                driver.find_element(By.ID, "health").text else "", 3.0)
+    health = lambda: driver.find_element(By.ID, "health").text  # noqa: E731
+    assert wait_for(lambda: health().startswith("box0 · ") and "frame sets/s" in health(), 5.0), health()
 
 
 def drag(d, view: str = "side", dx: int = 120, steps: int = 12) -> None:
@@ -255,8 +255,8 @@ def test_viewer_cannot_move_the_viewpoint_operator_can(driver, gateway, controls
     assert wait_for(lambda: len(controls) >= 2, 3.0), controls
     sent_s = time.monotonic() - t0
     time.sleep(0.3)
-    # paced by the gateway: at most display.control_rate_hz (15) a second, whatever the page sends
-    assert len(controls) <= 15 * (time.monotonic() - t0) + 2, (len(controls), sent_s)
+    # paced by the gateway: at most display.control_rate_hz (8) a second, whatever the page sends
+    assert len(controls) <= 8 * (time.monotonic() - t0) + 2, (len(controls), sent_s)
     first, last = controls[0], controls[-1]
     for c in controls:
         assert c.name == "side" and c.target == (0.0, 15.0, 5.0) and c.fov_deg == 60.0

@@ -342,7 +342,7 @@ def test_operator_moves_are_paced_and_bounded(running):
     assert first[0]["type"] == "hello" and first[0]["role"] == "operator"
     time.sleep(0.3)
     got = box.controls[n0:]
-    assert 1 <= len(got) <= 3, len(got)                  # 15 a second at most: the newest move wins
+    assert 1 <= len(got) <= 3, len(got)                  # 8 a second at most: the newest move wins
     last = got[-1]
     assert last.name == "side" and math.dist(last.eye, last.target) > 60
     o = Orbit.from_eye(last.eye, last.target)

@@ -29,9 +29,10 @@ class Display(Strict):
         "file in $CREDENTIALS_DIRECTORY (systemd LoadCredential=) read as viewer_token when that is empty"))
     operator_credential: str = Field("display-operator-token", description=(
         "file in $CREDENTIALS_DIRECTORY read as operator_token when that is empty"))
-    control_rate_hz: float = Field(15.0, gt=0, le=60, description=(
+    control_rate_hz: float = Field(8.0, gt=0, le=60, description=(
         "at most this many viewpoint moves a second go to the daemon per box, whatever the browsers "
-        "send; the newest move waiting is sent at the next slot, so a drag ends where it was let go"))
+        "send; the newest move waiting is sent at the next slot, so a drag ends where it was let go. "
+        "Held under zenoh.control_rate_hz, beyond which the daemon refuses a source's moves"))
     no_signal_ms: int = Field(600, ge=100, le=5000, description=(
         "a view with no new frame for this long is shown as \"no signal since HH:MM:SS\"; above the "
         "slowest frame interval (the daemon at its highest degrade level renders every second frame set)"))

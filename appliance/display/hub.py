@@ -71,9 +71,10 @@ def client_of(z: Zenoh, endpoints: list[str]) -> Zenoh:
     return z.model_copy(update={"mode": "client", "listen": [], "connect": list(endpoints)})
 
 
-def session_config(z: Zenoh) -> zenoh.Config:
-    """A client session: its open waits until an endpoint answers, and it reconnects every second."""
-    conf = zenoh_config(z)
+def session_config(z: Zenoh, resolve: Callable[[str], object] | None = None) -> zenoh.Config:
+    """A client session: its open waits until an endpoint answers, and it reconnects every second.
+    ``resolve``: the config's, for the relative paths of ``[zenoh.tls]`` / ``[zenoh.auth]``."""
+    conf = zenoh_config(z, resolve)
     # A client's open fails at once when nobody answers (timeout 0); -1: open waits for the daemon.
     conf.insert_json5("connect/exit_on_failure", "false")
     conf.insert_json5("connect/timeout_ms", "-1")
@@ -96,15 +97,15 @@ class Hub:
     """Zenoh in, asyncio out. Listeners (the browsers' connections) are called on the loop:
     ``on_frame(frame)``, ``on_message(box, dict)`` for pose, stats and box changes."""
 
-    def __init__(self, z: Zenoh, floor_z_mm: float = 0.0) -> None:
-        """``z``: a client's ``[zenoh]`` (:func:`client_of`)."""
+    def __init__(self, z: Zenoh, floor_z_mm: float = 0.0, resolve: Callable[[str], object] | None = None) -> None:
+        """``z``: a client's ``[zenoh]`` (:func:`client_of`); ``resolve``: the config's."""
         self.prefix = z.prefix
         self.endpoints = list(z.connect)
         self.floor_z_mm = floor_z_mm
         self.boxes: dict[str, BoxState] = {}
         self.listeners: set = set()
         self.counts = {"frames": 0, "poses": 0, "stats": 0, "bad": 0, "controls": 0}
-        self._conf = session_config(z)
+        self._conf = session_config(z, resolve)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._session: zenoh.Session | None = None
         self._subs: list = []

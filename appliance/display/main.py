@@ -38,7 +38,7 @@ def gateway_for(cfg: ApplianceConfig, endpoints: list[str] | None = None,
     d = cfg.display
     eps = list(endpoints or d.connect or daemon_endpoints(cfg.zenoh))
     views = {vp.name: Orbit.from_eye(vp.eye, vp.target, vp.fov_deg) for vp in cfg.render.viewpoints}
-    return Gateway(d, client_of(cfg.zenoh, eps), views, Access.from_config(d, env))
+    return Gateway(d, client_of(cfg.zenoh, eps), views, Access.from_config(d, env), resolve=cfg.resolve)
 
 
 def page_url(cfg: ApplianceConfig, host: str, port: int) -> str:

@@ -307,11 +307,14 @@ class Client:
 class Gateway:
     """The hub, the pacer and the browsers; :meth:`app` is the aiohttp application."""
 
-    def __init__(self, cfg: Display, zenoh_client: Zenoh, viewpoints: dict[str, Orbit], access: Access) -> None:
+    def __init__(self, cfg: Display, zenoh_client: Zenoh, viewpoints: dict[str, Orbit], access: Access,
+                 resolve=None) -> None:
         self.cfg = cfg
         self.access = access
-        self.hub = Hub(zenoh_client, floor_z_mm=cfg.floor_z_mm)
-        self.pacer = Pacer(self.hub, cfg.control_rate_hz, viewpoints)
+        self.hub = Hub(zenoh_client, floor_z_mm=cfg.floor_z_mm, resolve=resolve)
+        # the daemon refuses a source's controls beyond zenoh.control_rate_hz: stay under it
+        self.control_rate_hz = min(cfg.control_rate_hz, zenoh_client.control_rate_hz)
+        self.pacer = Pacer(self.hub, self.control_rate_hz, viewpoints)
         self.metrics = Metrics()
         self.clients: set[Client] = set()
         self.zid_tag = f"{secrets.token_hex(4)}-"     # display tokens of this gateway: <tag><client id>
