@@ -77,7 +77,8 @@ def _zenoh_running(cfg: ApplianceConfig, error: str) -> list[Check]:
     base = f"{z.prefix}/{cfg.box}"
     connect = [ep.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]") for ep in z.listen]
     try:
-        conf = zenoh_config(Zenoh(mode="client", listen=[], connect=connect, prefix=z.prefix))
+        conf = zenoh_config(Zenoh(mode="client", listen=[], connect=connect, prefix=z.prefix, tls=z.tls),
+                            cfg.resolve)
         # something that is not Zenoh would hold the handshake for the default 10 s
         conf.insert_json5("transport/unicast/open_timeout", "1000")
         s = zenoh.open(conf)
