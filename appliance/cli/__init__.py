@@ -16,6 +16,7 @@ from appliance.cli.common import training_venv, with_config
 from appliance.cli.dataset import register as register_dataset
 from appliance.cli.display import register_display
 from appliance.cli.eval_detector import register as register_eval_detector
+from appliance.cli.session import register as register_session
 from appliance.cli.tools import register_doctor, register_record, register_watch
 from appliance.config import load_config
 from appliance.errors import ApplianceError
@@ -194,6 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
     register_eval_reconstruction(sub)
     register_bench_pipeline(sub)
     register_record(sub)
+    register_session(sub)
     register_background(sub)
     register_display(sub)
     return p

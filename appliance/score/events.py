@@ -198,10 +198,13 @@ class BeanTask:
             if not lifted:
                 return []
             hand.state, hand.still_s = "holding", t_s
-            self.pending = [p for p in self.pending                 # picked up again before it settled
-                            if p.bean != hand.bean and np.linalg.norm((p.at_mm - hand.lay_mm)[:2]) > c.fall_radius_mm]
-            if hand.closed_s <= self.first_s:
-                return []                           # in the jaws before the session started
+            # picked up again before it settled: the bean let go, or one that came to lie where
+            # it fell; by the same tool, one transfer (its jaws slipped open a moment), no event
+            again = [p for p in self.pending if p.bean == hand.bean or (
+                hand.bean not in p.lying and np.linalg.norm((p.at_mm - hand.lay_mm)[:2]) <= c.fall_radius_mm)]
+            self.pending = [p for p in self.pending if p not in again]
+            if hand.closed_s <= self.first_s or any(p.tool == name for p in again):
+                return []                           # in the jaws before the session started, or again
             if hand.lay_mm[2] <= c.rest_max_z_mm:   # gripped where it lay
                 return [self._event("picked_up", hand.since_s, name, hand.bean, hand.lay_mm, cup=hand.from_cup)]
             # first seen in the jaws in the air (hidden when they closed): when they closed
@@ -209,6 +212,8 @@ class BeanTask:
         # holding (closed here: within open_gap_mm, the hysteresis)
         if tool.gap_mm <= c.grip_gap_mm:
             hand.still_s = t_s
+        if near is not None and near.track_id != hand.bean and self._at_rest(near, t_s):
+            near = None                             # a bean lying where the jaws pass is not the one held
         if near is not None:
             hand.bean, hand.seen_s, hand.bean_mm = near.track_id, t_s, near.position_mm.copy()
         slipped = any(b.track_id == hand.bean and tool.reach_mm(b.position_mm) >= c.release_mm

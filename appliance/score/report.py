@@ -194,3 +194,29 @@ def draw_paths(msg: SessionMessage, segs: dict, cfg: Score) -> np.ndarray:
     cv2.circle(head, (x + 176, 48), 3, PICKED, 1)
     cv2.putText(head, "picked up", (x + 184, 52), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     return np.vstack([head, np.hstack([top, side])])
+
+
+def format_summary(msg: SessionMessage) -> str:
+    """A session's score as text, for the terminal."""
+    lines = [f"session {msg.session_id} ({msg.state}): trainee {msg.trainee or '-'}, task {msg.task}, "
+             f"started {msg.started_utc}, {msg.elapsed_s:.1f} s",
+             f"  beans placed {msg.beans_placed}, drops {msg.drops} ({msg.drops_out_of_view} out of view)"
+             + (f", last placement at {msg.last_placement_s:.1f} s" if msg.last_placement_s is not None else "")]
+    if msg.tools:
+        width = max(len(label) for _, label in METRIC_ROWS)
+        lines.append(f"  {'':<{width}}  " + "  ".join(f"{t.tool:>10}" for t in msg.tools))
+        for key, label in METRIC_ROWS:
+            vals = [getattr(t, key) for t in msg.tools]
+            lines.append(f"  {label:<{width}}  " + "  ".join(
+                f"{'-':>10}" if v is None else f"{v:>10.4g}" if isinstance(v, float) else f"{v:>10}" for v in vals))
+    if msg.bimanual is not None:
+        b = msg.bimanual
+        r = "-" if b.speed_correlation is None else f"{b.speed_correlation:.2f}"
+        lines.append(f"  both tools ({', '.join(b.tools)}): speed correlation {r}, both moving "
+                     f"{b.simultaneous_motion_s:.1f} of {b.common_time_s:.1f} s, path share "
+                     f"{' : '.join(f'{100 * x:.0f}' for x in b.path_share)}")
+    if msg.summary_dir:
+        lines.append(f"  files: {msg.summary_dir}")
+    if msg.note:
+        lines.append(f"  note: {msg.note}")
+    return "\n".join(lines)

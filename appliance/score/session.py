@@ -262,6 +262,8 @@ class SessionScorer:
 
     def _apply(self, msg: SessionControl, t_s: float) -> list[SessionMessage]:
         out = []
+        if msg.action == "start" and self.session is not None and msg.session_id == self.session.session_id:
+            return out                          # the same start again (a client resending): running
         if self.session is not None:
             out.append(self.stop())
         if msg.action == "start":
