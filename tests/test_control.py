@@ -170,7 +170,8 @@ def test_viewpoint_bounds_hold_the_rig_and_the_configured_views():
     rig = build_rig(cfg)
     assert (lo <= rig.centers.min(axis=0)).all() and (hi >= rig.centers.max(axis=0)).all()
     assert (lo <= np.array(cfg.render.viewpoints[0].eye)).all()
-    assert (hi - lo < 3000).all()                              # a box, not the world
+    assert (hi - lo < 5000).all()                              # a box, not the world
+    assert (hi - lo > 2 * cfg.render.viewpoint_margin_mm).all()
 
 
 @pytest.fixture(scope="module")

@@ -176,9 +176,9 @@ class Render(Strict):
     max_viewpoints: int = Field(4, ge=1, le=32, description=(
         "at most this many viewpoints, the configured ones included: a control message naming a "
         "new one beyond it is refused (each costs a render, about 14 ms on 2 cores, and GPU memory)"))
-    viewpoint_margin_mm: float = Field(500.0, gt=0, le=10000, description=(
+    viewpoint_margin_mm: float = Field(1500.0, gt=0, le=10000, description=(
         "a control message's eye and target must lie within this of the box around the cameras, "
-        "the ports and the configured viewpoints, mm"))
+        "the ports and the configured viewpoints, mm; 1500, the farthest the display's orbit goes"))
 
     @model_validator(mode="after")
     def _within_max(self) -> "Render":
