@@ -382,3 +382,23 @@ def test_the_gateway_starts_before_the_daemon_and_stops_without_it(tmp_path):
         rc = proc.wait(timeout=10)
     err = proc.stderr.read()
     assert rc == 0 and "Traceback" not in err, err
+
+
+def test_each_page_counts_as_a_display_of_its_box(running):
+    """The daemon (and doctor) count ``<p>/<box>/display/<id>`` tokens: one per page watching the box
+    (with none, Publisher.displays() says 1 when anything subscribes: the gateway's pose subscriber)."""
+    gw, box = running
+    before = box.pub.displays()
+    assert before <= 1
+
+    async def go():
+        pages = [await _session(gw.url, {"box": "box0"}) for _ in range(2)]
+        await asyncio.sleep(0.5)
+        during = box.pub.displays()
+        for s, _ in pages:
+            await s.close()
+        await asyncio.sleep(0.5)
+        return during
+    during = asyncio.run(go())
+    assert during == 2
+    assert _wait(lambda: box.pub.displays() == before, 2.0)
