@@ -66,8 +66,7 @@ def main() -> int:
 
     t1 = time.monotonic()
     settings = mining.MineSettings(keep=args.keep)
-    # the config it was recorded with: replay.toml leaves detector.head_model relative to the config
-    # folder it came from (tools/record.py absolutizes only detector.model)
+    # the config it was recorded with (the session's replay.toml gives the same rig and models)
     miner = mining.mine(load_config(config), session, settings, progress=print)
     mine_s = time.monotonic() - t1
     truths = [clip.truths[clip_frame(m.sync_index, len(clip.truths), bounce)] for m in miner.sets]

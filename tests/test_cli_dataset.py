@@ -67,7 +67,7 @@ def test_mine_a_recorded_session(tmp_path, capsys):
     box = tmp_path / "box.toml"
     box.write_text(DEFAULT_CONFIG.read_text().replace("clip_frames = 90", "clip_frames = 20")
                    .replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
-                   .replace('"../models/', f'"{DEFAULT_CONFIG.parents[1] / "models"}/'))
+                   .replace('"../models/easyvis-pose', f'"{DEFAULT_CONFIG.parents[1] / "models"}/easyvis-pose'))
     assert main(["record", "--config", str(box), "--out", str(tmp_path / "session"), "--frames", "20"]) == 0
     capsys.readouterr()
     assert main(["dataset", "mine", "--recording", str(tmp_path / "session"), "--out", str(tmp_path / "mined"),

@@ -320,10 +320,17 @@ class Miner:
 
 
 def replay_config(cfg: ApplianceConfig, recording: Path) -> ApplianceConfig:
-    """``cfg`` reading ``recording`` as fast as it decodes, once through."""
+    """``cfg`` reading ``recording`` as fast as it decodes, once through. A head model the config
+    names relative to a folder it no longer sits in (a session's replay.toml carries the pose
+    model's path made absolute, not the head model's) is looked for beside the pose model."""
     src = cfg.source.model_copy(update={"type": "replay", "replay": cfg.source.replay.model_copy(
         update={"path": str(Path(recording).resolve()), "realtime": False, "loop": False})})
-    return cfg.model_copy(update={"source": src})
+    d = cfg.detector
+    if d.head_model and not cfg.resolve(d.head_model).exists():
+        beside = cfg.resolve(d.model).parent / Path(d.head_model).name
+        if beside.exists():
+            d = d.model_copy(update={"head_model": str(beside)})
+    return cfg.model_copy(update={"source": src, "detector": d})
 
 
 def mine(cfg: ApplianceConfig, recording: Path, settings: MineSettings = MineSettings(),
