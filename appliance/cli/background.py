@@ -28,7 +28,7 @@ def cmd_eval_render(args) -> int:
     report_file.prepare(args.out)
     if args.figure:
         report_file.prepare(args.figure, "figure", "background.png")
-    report, cap = evaluate(cfg, from_source=args.from_source, progress=lambda m: print(m, flush=True))
+    report, cap, renders = evaluate(cfg, from_source=args.from_source, progress=lambda m: print(m, flush=True))
     print(f"leave one out ({report['images']}):")
     print(format_row(report["leave_one_out"]["mean"]))
     a = report["all_views"]
@@ -38,7 +38,7 @@ def cmd_eval_render(args) -> int:
         print(format_row(row))
     print(format_row(a["mean"]))
     if args.figure:
-        figure(cfg, cap.mesh, args.figure)
+        figure(cfg, cap.mesh, args.figure, held=renders[len(renders) // 2])
         print(f"wrote {args.figure}")
     if args.out:
         report_file.write(args.out, json.dumps(report, indent=1) + "\n")

@@ -26,14 +26,14 @@ class Background(Strict):
         "each view's depth is found from this many other views, the nearest ones (a trocar "
         "array's other four)"))
     planes: int = Field(128, ge=8, le=1024, description=(
-        "depth planes of the coarse sweep (at half resolution, spaced evenly in inverse depth); "
-        "128 steps about 2 px at half resolution over 40-500 mm for the simulated array's 50 mm baseline"))
+        "depth planes of the coarse sweep (at half resolution, evenly in inverse depth); 128 step "
+        "about 2 px over 40-500 mm at a 50 mm baseline, which the refinement then closes"))
     window_px: int = Field(11, ge=3, le=41, description=(
         "side of the square window the views are compared over (zero-mean normalised cross-"
         "correlation), at full resolution; the coarse sweep uses half of it"))
     refine_iterations: int = Field(6, ge=0, le=12, description=(
-        "refinement steps at full resolution after the sweep, each halving the step (on the "
-        "simulated box: 0.42 mm median depth error after the sweep, 0.11 after 4 steps, 0.08 after 6)"))
+        "refinement steps at full resolution after the sweep, each halving the step; 6, where the "
+        "simulated box's depth error stops falling (docs/results.md)"))
     min_score: float = Field(0.6, ge=-1, le=1, description=(
         "a pixel whose best correlation with the other views is below this gets no depth "
         "(textureless walls, glare, what only one view sees)"))

@@ -128,9 +128,10 @@ def score_view(renderer: Renderer, cam: Camera, image: np.ndarray, mask: np.ndar
 
 
 def leave_one_out(rig: Rig, images: list[np.ndarray], masks: list[np.ndarray] | None, p: Background,
-                  ctx=None, truth=None, progress=None) -> dict:
+                  ctx=None, truth=None, progress=None, renders: list | None = None) -> dict:
     """Per camera of ``rig``: capture from the others, score its view (see the module's doc).
-    ``truth``: the simulator's true views (``true_views``) for the depth figures."""
+    ``truth``: the simulator's true views (``true_views``) for the depth figures; ``renders``:
+    a list to append (camera name, its view rendered from the others, its image) to."""
     masks = masks if masks is not None else [np.ones(im.shape[:2], bool) for im in images]
     w, h = rig.cameras[0].size
     renderer = Renderer(w, h, ctx=ctx)
@@ -146,6 +147,8 @@ def leave_one_out(rig: Rig, images: list[np.ndarray], masks: list[np.ndarray] | 
         img, m = undistort(cam, images[v], masks[v])
         row, view = score_view(renderer, cam, img, m)
         row.update(view=cam.name, capture_s=seconds, triangles=int(len(cap.mesh.faces)))
+        if renders is not None:
+            renders.append((cam.name, view.image, img))
         if truth is not None:
             sub = rig.subset([rig.names[i] for i in keep])
             seen = seen_by(sub, cam, truth[v].depth, [true_depths[i] for i in keep])
@@ -225,17 +228,20 @@ def evaluate(cfg, from_source: bool = False, ctx=None, progress=None) -> tuple[d
         images, masks = clean_views(frames, masks)
     else:
         images, masks = [t.image for t in truth], None
+    renders: list = []
     report = {"views": rig.names, "images": "source, tools masked" if from_source else "simulated box, no tools",
               "leave_one_out": leave_one_out(rig, images, masks, cfg.background, ctx=renderer.ctx,
-                                             truth=truth, progress=progress)}
+                                             truth=truth, progress=progress, renders=renders)}
     report["all_views"], cap = captured_all(rig, images, masks, cfg.background, ctx=renderer.ctx, truth=truth)
     renderer.release()
-    return report, cap
+    return report, cap, renders
 
 
-def figure(cfg, mesh, path, time_s: float = 2.0, ctx=None) -> None:
+def figure(cfg, mesh, path, held=None, time_s: float = 2.0, ctx=None) -> None:
     """A novel view (the config's first viewpoint) of the bean drop at ``time_s`` over the
-    captured background ``mesh``, beside the same over the true box: one PNG, half size."""
+    captured background ``mesh``, beside the same over the true box; below, if ``held`` (a
+    camera's name, its view rendered from the others' capture, its own image), those two. One
+    PNG, half size."""
     from appliance.render.novel import viewpoint_camera
     from appliance.sim.motion import motion
 
@@ -248,8 +254,20 @@ def figure(cfg, mesh, path, time_s: float = 2.0, ctx=None) -> None:
         r = Renderer(*cam.size, ctx=ctx, background=bg)
         img = r.render(scene, cam).image.copy()
         r.release()
-        cv2.putText(img, label, (12, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (255, 255, 255), 2, cv2.LINE_AA)
-        shots.append(img)
-    sheet = cv2.resize(np.hstack(shots), None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+        shots.append(_label(img, f"{vp.name} view over the {label}"))
+    rows = [np.hstack(shots)]
+    if held is not None:
+        name, rendered, actual = held
+        pair = [cv2.resize(im, cam.size, interpolation=cv2.INTER_AREA) for im in (rendered, actual)]
+        rows.append(np.hstack([_label(pair[0], f"{name} from the other views' capture"),
+                               _label(pair[1], f"{name}'s own image")]))
+    sheet = cv2.resize(np.vstack(rows), None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
     if not cv2.imwrite(str(path), sheet, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
         raise OSError(f"cannot write {path}")
+
+
+def _label(img: np.ndarray, text: str) -> np.ndarray:
+    img = img.copy()
+    cv2.putText(img, text, (12, 32), cv2.FONT_HERSHEY_SIMPLEX, 0.85, (0, 0, 0), 4, cv2.LINE_AA)
+    cv2.putText(img, text, (12, 32), cv2.FONT_HERSHEY_SIMPLEX, 0.85, (255, 255, 255), 2, cv2.LINE_AA)
+    return img
