@@ -136,6 +136,13 @@ def test_replay_config_round_trips_the_config(config_path):
     assert Path(data["detector"]["model"]).is_absolute()
 
 
+def test_replay_config_names_the_head_model_wherever_the_session_goes(tmp_path):
+    cfg = load_config(REPO / "config" / "box-5cam.toml")
+    data = replay_config(cfg, "calibration.toml")
+    head = Path(data["detector"]["head_model"])
+    assert head.is_absolute() and head.resolve() == (REPO / "models" / "easyvis-head.onnx").resolve()
+
+
 def test_command_prints_what_it_wrote_and_refuses_an_existing_session(tmp_path, config_path, capsys):
     out = tmp_path / "s2"
     assert main(["record", "--config", str(config_path), "--out", str(out), "--frames", "5"]) == 0

@@ -249,6 +249,8 @@ def replay_config(cfg: ApplianceConfig, calibration_name: str) -> dict:
     data["source"] = {"type": "replay", "replay": {"path": ".", "realtime": True, "loop": False}}
     data["calibration"]["file"] = calibration_name
     data["detector"]["model"] = str(cfg.resolve(cfg.detector.model))
+    if cfg.detector.head_model:      # a relative path would be read from the session folder
+        data["detector"]["head_model"] = str(cfg.resolve(cfg.detector.head_model))
     if data["detector"]["type"] == "oracle":
         data["detector"]["type"] = "onnx"       # the oracle reads the simulator, which a replay has not
     if data["render"]["background"] != "sim":
