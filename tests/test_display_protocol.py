@@ -402,3 +402,36 @@ def test_each_page_counts_as_a_display_of_its_box(running):
     during = asyncio.run(go())
     assert during == 2
     assert _wait(lambda: box.pub.displays() == before, 2.0)
+
+
+def test_tls_serves_wss_and_a_bad_key_is_a_clear_error(tmp_path, running):
+    import shutil
+    import ssl
+    import subprocess
+
+    from appliance.display.server import tls_context
+
+    if shutil.which("openssl") is None:
+        pytest.skip("needs the openssl command to make a certificate")
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-subj", "/CN=127.0.0.1",
+                    "-addext", "subjectAltName=IP:127.0.0.1", "-days", "1", "-keyout", str(key), "-out", str(cert)],
+                   check=True, capture_output=True)
+    _, box = running
+    gw = Running(box_port(box), tls_certificate=str(cert), tls_private_key=str(key))
+    try:
+        async def go():
+            ctx = ssl.create_default_context(cafile=str(cert))
+            async with aiohttp.ClientSession() as s:
+                async with s.ws_connect(f"wss://127.0.0.1:{gw.port}/ws", ssl=ctx) as ws:
+                    await ws.send_str(json.dumps({"type": "hello", "box": "box0"}))
+                    return await _collect(ws, 1.0)
+        heads, texts = asyncio.run(go())
+    finally:
+        gw.stop()
+    assert texts[0]["type"] == "hello" and len(heads) > 5
+    assert "https://127.0.0.1:" in gw.log[0]
+    with pytest.raises(ConfigError, match="do not load"):
+        tls_context(Display(tls_certificate=str(cert), tls_private_key=str(cert)), lambda p: p)
+    with pytest.raises(ConfigError, match="does not exist; give the PEM files' paths"):
+        tls_context(Display(tls_certificate=str(tmp_path / "nope.pem"), tls_private_key=str(key)), lambda p: p)
