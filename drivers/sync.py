@@ -13,9 +13,10 @@ later than it. ``poll(now_ns)`` applies the same limit against a wall clock
 """
 from __future__ import annotations
 
+import dataclasses
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -75,6 +76,9 @@ class SyncStats:
     incomplete: int = 0
     missing: dict[str, int] = field(default_factory=dict)
     late: dict[str, int] = field(default_factory=dict)   # frames that came after their set had gone
+    # hardware: frames further than the tolerance from their set's other views (taken out of it)
+    out_of_tolerance: dict[str, int] = field(default_factory=dict)
+    slips: dict[str, int] = field(default_factory=dict)  # hardware: renumberings by whole pulses
 
     def count(self, frameset: FrameSet) -> None:
         self.sets += 1
@@ -95,7 +99,8 @@ class _Synchroniser:
             raise ValueError(f"camera names must be unique, got {list(cameras)}")
         self.cameras = tuple(cameras)
         self._index = {c: i for i, c in enumerate(self.cameras)}
-        self.stats = SyncStats(missing={c: 0 for c in cameras}, late={c: 0 for c in cameras})
+        self.stats = SyncStats(missing={c: 0 for c in cameras}, late={c: 0 for c in cameras},
+                               out_of_tolerance={c: 0 for c in cameras}, slips={c: 0 for c in cameras})
         self.skew = SkewMeter(self.cameras, skew_window)
 
     def _slot(self, frame: Frame) -> int:
@@ -202,32 +207,100 @@ class HardwareSync(_Synchroniser):
       delivered with its absent views as None.
     max_wait_ns: the same limit by the wall clock, for ``poll(now_ns)``; the
       time is counted from the set's first frame's capture_ns.
+    tolerance_ns: frames of one pulse must lie within this of the set's reference time (the
+      median of its views). One further off is taken out of the set (delivered as None; counted
+      in stats.out_of_tolerance): it was not exposed with the others. None: no check.
+    period_ns: the trigger period. With it, a frame off by a whole number k of periods (within
+      the tolerance) means the camera missed (k > 0) or gained pulses: from then on its frames
+      are renumbered by k (stats.slips) and this one goes to the set it belongs to. Needs three
+      views in the set, so that the median says which camera is off.
     """
 
     def __init__(self, cameras: Sequence[str], max_lag: int = 2,
-                 max_wait_ns: int = 200_000_000, skew_window: int = 101):
+                 max_wait_ns: int = 200_000_000, skew_window: int = 101,
+                 tolerance_ns: int | None = None, period_ns: int | None = None):
         super().__init__(cameras, skew_window)
         if max_lag < 1:
             raise ValueError(f"max_lag must be >= 1, got {max_lag}")
+        if tolerance_ns is not None and tolerance_ns <= 0:
+            raise ValueError(f"tolerance_ns must be > 0, got {tolerance_ns}")
         self.max_lag = int(max_lag)
         self.max_wait_ns = int(max_wait_ns)
+        self.tolerance_ns = None if tolerance_ns is None else int(tolerance_ns)
+        self.period_ns = None if not period_ns else int(period_ns)
+        self.offsets = {c: 0 for c in self.cameras}      # pulses added to each camera's sequence
         self._pending: dict[int, list[Frame | None]] = {}
         self._first_ns: dict[int, int] = {}
         self._latest_seq: int | None = None
         self._emitted_seq: int | None = None
 
+    def reset_camera(self, camera: str) -> None:
+        """Forget a camera's renumbering (it was reopened and numbered afresh)."""
+        self.offsets[camera] = 0
+
     def push(self, frame: Frame) -> list[FrameSet]:
-        i = self._slot(frame)
+        self._slot(frame)
+        if self.offsets[frame.camera]:
+            frame = dataclasses.replace(frame, sequence=frame.sequence + self.offsets[frame.camera])
+        if not self._insert(frame):
+            return []
+        return self._drain(lambda s: self._latest_seq - s >= self.max_lag)
+
+    def _insert(self, frame: Frame) -> bool:
         seq = frame.sequence
         if self._emitted_seq is not None and seq <= self._emitted_seq:
             self.stats.late[frame.camera] += 1
-            return []
+            return False
         slots = self._pending.setdefault(seq, [None] * len(self.cameras))
         self._first_ns.setdefault(seq, frame.capture_ns)
-        slots[i] = frame
+        self._first_ns[seq] = min(self._first_ns[seq], frame.capture_ns)
+        if slots[self._index[frame.camera]] is not None:
+            self.stats.late[frame.camera] += 1      # two frames for one pulse: keep the first
+            return False
+        slots[self._index[frame.camera]] = frame
         if self._latest_seq is None or seq > self._latest_seq:
             self._latest_seq = seq
-        return self._drain(lambda s: self._latest_seq - s >= self.max_lag)
+        return True
+
+    def _renumber_pending(self, slot: int, k: int, extra: list[Frame]) -> None:
+        """Move camera ``slot``'s frames (``extra`` and those already waiting) k pulses on."""
+        frames = list(extra)
+        for s in sorted(self._pending):
+            f = self._pending[s][slot]
+            if f is not None:
+                self._pending[s][slot] = None
+                frames.append(f)
+                if all(x is None for x in self._pending[s]):
+                    del self._pending[s]
+                    del self._first_ns[s]
+        for f in frames:
+            self._insert(dataclasses.replace(f, sequence=f.sequence + k))   # at or before a set gone: late
+
+    def _within_tolerance(self, seq: int, slots: list[Frame | None]) -> list[Frame | None]:
+        """The set's views with those not exposed with the others taken out (and a slipped
+        camera's frame moved to its own pulse, its numbering corrected)."""
+        if self.tolerance_ns is None:
+            return slots
+        present = [f for f in slots if f is not None]
+        if len(present) < 2:
+            return slots
+        ref = int(np.median(np.array([f.capture_ns for f in present], dtype=np.int64)))
+        out = list(slots)
+        for i, f in enumerate(slots):
+            if f is None or abs(f.capture_ns - ref) <= self.tolerance_ns:
+                continue
+            off = f.capture_ns - ref
+            k = round(off / self.period_ns) if self.period_ns else 0
+            if len(present) >= 3 and k and abs(off - k * self.period_ns) <= self.tolerance_ns:
+                self.offsets[f.camera] += k
+                self.stats.slips[f.camera] += 1
+                out[i] = None
+                self._renumber_pending(i, k, [f])
+                continue
+            if len(present) >= 3:
+                out[i] = None       # with two views the median cannot say which one is off
+            self.stats.out_of_tolerance[f.camera] += 1
+        return out
 
     def poll(self, now_ns: int) -> list[FrameSet]:
         return self._drain(lambda s: now_ns - self._first_ns[s] >= self.max_wait_ns)
@@ -237,12 +310,202 @@ class HardwareSync(_Synchroniser):
 
     def _drain(self, give_up) -> list[FrameSet]:
         out: list[FrameSet] = []
-        for seq in sorted(self._pending):
+        while self._pending:
+            seq = min(self._pending)
             slots = self._pending[seq]
             if any(f is None for f in slots) and not give_up(seq):
                 break       # sets go out in order: a later complete set waits for this one
             del self._pending[seq]
             del self._first_ns[seq]
             self._emitted_seq = seq
+            slots = self._within_tolerance(seq, slots)
             out.append(self._emit(make_frameset(seq, self.cameras, slots)))
         return out
+
+
+# --------------------------------------------------------------------------- sync figures
+@dataclass(frozen=True)
+class CameraSync:
+    """One camera's sync over a window of frame sets (ms; None where not measurable).
+
+    skew_ms: median offset of its frames from their set's reference time (sets of >= 2 views).
+    skew_p95_ms: 95th percentile of that offset's size.
+    drift_ms: how far its skew moved across the window: median over the last third of the
+      window less median over the first third (a free-running or separately triggered camera
+      walks away; noise of single frames does not move a median).
+    interval_ms / jitter_ms: median and standard deviation of the time from one of its frames
+      to the next, per frame of its own sequence (a drop does not count as a long interval).
+    dropped: frames of its own sequence that reached no frame set (the camera or driver
+      dropped them, or they fell out of their set), since the meter started.
+    """
+
+    frames: int
+    skew_ms: float | None
+    skew_p95_ms: float | None
+    drift_ms: float | None
+    interval_ms: float | None
+    jitter_ms: float | None
+    dropped: int
+
+
+@dataclass(frozen=True)
+class SyncWarning:
+    """What is over the tolerance: camera, kind (skew, skew_p95, drift, out_of_tolerance,
+    slips) and a line for people."""
+
+    camera: str
+    kind: str
+    text: str
+
+
+@dataclass(frozen=True)
+class SyncFigures:
+    """Every camera's CameraSync, the worst skew, and what is over the tolerance (warnings)."""
+
+    tolerance_ms: float
+    span_s: float                     # capture time the window covers
+    cameras: dict[str, CameraSync]
+    counts: dict[str, dict[str, int]] = field(default_factory=dict)   # the source's own counters
+    warnings: tuple[SyncWarning, ...] = ()
+
+    @property
+    def worst(self) -> str | None:
+        """The camera whose median skew is furthest from 0 (None: no skew measured)."""
+        med = {c: abs(v.skew_ms) for c, v in self.cameras.items() if v.skew_ms is not None}
+        return max(med, key=med.get) if med else None
+
+    @property
+    def skew_ms(self) -> float | None:
+        w = self.worst
+        return None if w is None else self.cameras[w].skew_ms
+
+    @property
+    def skew_p95_ms(self) -> float | None:
+        p = [v.skew_p95_ms for v in self.cameras.values() if v.skew_p95_ms is not None]
+        return max(p) if p else None
+
+    def to_dict(self) -> dict:
+        """JSON-ready, rounded to the microsecond (the stats message and doctor's --json)."""
+        def r(x):
+            return None if x is None else round(x, 3)
+
+        return {"tolerance_ms": r(self.tolerance_ms), "span_s": round(self.span_s, 2),
+                "worst": self.worst, "skew_ms": r(self.skew_ms), "skew_p95_ms": r(self.skew_p95_ms),
+                "cameras": {c: {k: (r(v) if isinstance(v, float) else v)
+                                for k, v in dataclasses.asdict(s).items()}
+                            for c, s in self.cameras.items()},
+                "counts": {c: dict(v) for c, v in self.counts.items()},
+                "warnings": [dataclasses.asdict(w) for w in self.warnings]}
+
+    def line(self) -> str:
+        """One line: ``skew_ms cam0=+0.12 cam1=-0.80 (worst cam1, p95 1.02, tolerance 8.0)``."""
+        parts = [f"{c}={v.skew_ms:+.2f}" if v.skew_ms is not None else f"{c}=n/a"
+                 for c, v in self.cameras.items()]
+        tail = "" if self.worst is None else f" (worst {self.worst}, p95 {self.skew_p95_ms:.2f}"
+        tail += f", tolerance {self.tolerance_ms:.1f})" if tail else ""
+        return "skew_ms " + " ".join(parts) + tail
+
+
+class SyncMeter:
+    """Per-camera skew, drift, interval jitter and drops over the last ``window`` frame sets.
+
+    The one place these figures are computed: the live stats (appliance/pipeline/stats.py) feed
+    it every frame set the source delivers, ``appliance doctor`` the frame sets it reads, and
+    both show ``figures()``. Works on any source's frame sets: skew from FrameSet.skew_ns,
+    intervals and drops from each camera's Frame.sequence and capture_ns.
+
+    cameras: the views. tolerance_ns: the sync tolerance the warnings compare with.
+    """
+
+    def __init__(self, cameras: Sequence[str], tolerance_ns: int, window: int = 300):
+        self.cameras = tuple(cameras)
+        self.tolerance_ns = int(tolerance_ns)
+        self._skew = {c: deque(maxlen=window) for c in self.cameras}       # (capture_ns, skew_ns)
+        self._interval = {c: deque(maxlen=window) for c in self.cameras}   # ns per frame step
+        self._last: dict[str, tuple[int, int]] = {}                         # camera: (sequence, ns)
+        self._dropped = {c: 0 for c in self.cameras}
+        self._frames = {c: 0 for c in self.cameras}
+        self._t = deque(maxlen=window)                                      # set capture_ns
+        self._marks: dict[tuple[str, str], tuple[int, int | None]] = {}    # a count last grew at
+
+    # the source's counters that are warned of while they grew within the window
+    COUNTED = {"out_of_tolerance": "frames out of the tolerance taken out of their set",
+               "slips": "trigger pulses missed or gained (frames renumbered)"}
+
+    def update(self, frameset: FrameSet) -> None:
+        present = sum(f is not None for f in frameset.frames)
+        if present == 0:
+            return
+        self._t.append(frameset.capture_ns)
+        skews = frameset.skew_ns or (0,) * len(frameset.frames)
+        for cam, f, skew in zip(frameset.cameras, frameset.frames, skews):
+            if f is None or cam not in self._skew:
+                continue
+            self._frames[cam] += 1
+            if present >= 2:
+                self._skew[cam].append((frameset.capture_ns, int(skew)))
+            last = self._last.get(cam)
+            self._last[cam] = (f.sequence, f.capture_ns)
+            if last is None:
+                continue
+            step = f.sequence - last[0]
+            if step < 1 or f.capture_ns <= last[1]:
+                continue        # numbered afresh (a reopened camera), or a clock step: no drop
+            self._dropped[cam] += step - 1
+            self._interval[cam].append((f.capture_ns - last[1]) / step)
+
+    def figures(self, counts: Mapping[str, Mapping[str, int]] | None = None) -> SyncFigures:
+        """The figures now. counts: the source's own counters per camera since start (e.g. the
+        hardware sync's out_of_tolerance and slips), shown as they are; one in COUNTED is a
+        warning while it grew within the window (between this call and one before)."""
+        tol_ms = self.tolerance_ns / 1e6
+        cams: dict[str, CameraSync] = {}
+        warnings: list[SyncWarning] = []
+        for c in self.cameras:
+            sk = np.array(self._skew[c], dtype=np.int64).reshape(-1, 2)
+            iv = np.array(self._interval[c], dtype=float)
+            med = p95 = drift = None
+            if len(sk):
+                s = sk[:, 1] / 1e6
+                med = float(np.median(s))
+                p95 = float(np.percentile(np.abs(s), 95))
+                third = len(s) // 3
+                if third >= 3:
+                    drift = float(np.median(s[-third:]) - np.median(s[:third]))
+            cams[c] = CameraSync(self._frames[c], med, p95, drift,
+                                 float(np.median(iv)) / 1e6 if len(iv) else None,
+                                 float(np.std(iv)) / 1e6 if len(iv) >= 2 else None,
+                                 self._dropped[c])
+            if med is not None and abs(med) > tol_ms:
+                warnings.append(SyncWarning(c, "skew", f"{c} skew {med:+.2f} ms is over the "
+                                                       f"{tol_ms:.1f} ms tolerance"))
+            elif p95 is not None and p95 > tol_ms:
+                warnings.append(SyncWarning(c, "skew_p95", f"{c} skew p95 {p95:.2f} ms is over the "
+                                                           f"{tol_ms:.1f} ms tolerance"))
+            if drift is not None and abs(drift) > tol_ms:
+                warnings.append(SyncWarning(c, "drift", f"{c} drifted {drift:+.2f} ms in {self.span_s():.0f} s, "
+                                                        f"more than the {tol_ms:.1f} ms tolerance"))
+        counts = {c: dict(v) for c, v in (counts or {}).items()}
+        now = self._t[-1] if self._t else 0
+        for c, v in counts.items():
+            for key, what in self.COUNTED.items():
+                seen, when = self._marks.get((c, key), (0, None))
+                if v.get(key, 0) > seen:
+                    seen, when = v[key], now
+                self._marks[(c, key)] = (min(seen, v.get(key, 0)), when)
+                if when is not None and self._t and when >= self._t[0]:
+                    warnings.append(SyncWarning(c, key, f"{c}: {what} ({v.get(key, 0)} since start)"))
+        return SyncFigures(tol_ms, self.span_s(), cams, counts, tuple(warnings))
+
+    def span_s(self) -> float:
+        return (self._t[-1] - self._t[0]) / 1e9 if len(self._t) >= 2 else 0.0
+
+
+def sync_figures(framesets: Iterable[FrameSet], cameras: Sequence[str], tolerance_ns: int,
+                 counts: Mapping[str, Mapping[str, int]] | None = None) -> SyncFigures:
+    """SyncMeter's figures over these frame sets, all of them in one window."""
+    sets = list(framesets)
+    meter = SyncMeter(cameras, tolerance_ns, window=max(1, len(sets)))
+    for fs in sets:
+        meter.update(fs)
+    return meter.figures(counts)

@@ -209,3 +209,67 @@ class HardwareTrigger:
     def __exit__(self, *exc: object) -> None:
         if self.running:
             self.stop()
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """Which trocar array to trigger: its name (for messages), VID:PID and serial ("" any)."""
+
+    name: str
+    usb_id: str
+    serial: str = ""
+
+
+class ArrayTriggers:
+    """The frame triggers of every trocar array of a source, started and stopped together.
+
+    Each array is looked up on USB when started (find_array), not when built, so an array
+    plugged in after the daemon started is found by the source's next try. start() starts
+    them in order and, if one fails, stops those it started and raises its SourceError;
+    stop() stops every one running. Each array runs its own trigger: two arrays are in
+    step only as far as their clocks agree, which the sync figures show (skew, drift).
+
+    find / make: how an array is found and its trigger made (tests pass stand-ins).
+    """
+
+    def __init__(self, arrays: list[ArraySpec], rate_hz: float, backend: Any = None,
+                 find=None, make=None):
+        if not arrays:
+            raise SourceError("hardware sync needs the trocar arrays' USB devices: list each "
+                              "array under [[source.v4l2.arrays]] (name, vid, pid, serial)")
+        self.arrays = list(arrays)
+        self.rate_hz = float(rate_hz)
+        self.backend = backend
+        self._find = find or (lambda spec: find_array(spec.usb_id, spec.serial, self.backend)[0])
+        self._make = make or (lambda device: HardwareTrigger(device, self.rate_hz))
+        HardwareTrigger(None, self.rate_hz)         # the rate's range, checked now
+        self.triggers: list[HardwareTrigger] = []
+        self.running = False
+
+    def start(self) -> None:
+        started: list[HardwareTrigger] = []
+        for spec in self.arrays:
+            try:
+                trigger = self._make(self._find(spec))
+                trigger.start()
+            except SourceError as e:
+                for t in started:
+                    try:
+                        t.stop()
+                    except SourceError:
+                        pass
+                raise SourceError(f"array {spec.name}: {e}") from None
+            started.append(trigger)
+        self.triggers, self.running = started, True
+
+    def stop(self) -> None:
+        errors = []
+        for t in self.triggers:
+            try:
+                if t.running:
+                    t.stop()
+            except SourceError as e:
+                errors.append(str(e))
+        self.running = False
+        if errors:
+            raise SourceError("; ".join(errors))

@@ -1,12 +1,17 @@
-"""Live capture from V4L2 cameras through OpenCV's CAP_V4L2 backend.
+"""Live capture from V4L2 cameras: by ioctl (drivers/v4l2_ioctl.py, the default) or through
+OpenCV's CAP_V4L2 backend.
 
-Every camera is grabbed before any is retrieved (grab only dequeues a buffer;
-retrieve decodes it), so the exposures of one round are as close in time as
-the USB bus allows. Timestamps are the kernel's buffer timestamps, which
-OpenCV's V4L2 backend returns as CAP_PROP_POS_MSEC, moved onto
-CLOCK_MONOTONIC in ns. A camera that stops delivering is closed and reopened
-with exponential back-off while the others go on; its view comes out of the
-synchroniser as missing and is counted.
+The ioctl backend reads each buffer the driver hands back (VIDIOC_DQBUF): its own sequence
+(frame N since STREAMON; a gap is a frame the driver dropped, counted) and its own timestamp
+(UVC: CLOCK_MONOTONIC at the start of exposure). MJPEG frames stay JPEG bytes until used
+(EncodedFrame), so a frame set dropped as stale is never decoded. The OpenCV backend, the
+fallback (``backend="opencv"``), hides both: its time is CAP_PROP_POS_MSEC moved onto
+CLOCK_MONOTONIC, and its sequence is estimated from the time between frames.
+
+Every camera is grabbed before any is retrieved (grab only dequeues a buffer; retrieve
+copies or decodes it). A camera that stops delivering is closed and reopened with
+exponential back-off while the others go on; its view comes out of the synchroniser as
+missing and is counted.
 """
 from __future__ import annotations
 
@@ -20,12 +25,16 @@ from typing import Callable, Sequence
 
 import cv2
 
-from .source import CameraInfo, Frame, FrameSet, SourceError
+import numpy as np
+
+from . import v4l2_ioctl as vio
+from .source import CameraInfo, EncodedFrame, Frame, FrameSet, SourceError
 from .sync import HardwareSync, SoftwareSync
 
 log = logging.getLogger(__name__)
 
 FOURCCS = ("MJPG", "YUYV")
+BACKENDS = ("ioctl", "opencv")
 MAX_TIMESTAMP_AGE_NS = 5_000_000_000    # older than this, a buffer time is on some other clock
 
 
@@ -85,7 +94,8 @@ class CameraStats:
     """Per-camera counters, cheap and always on."""
 
     frames: int = 0
-    dropped: int = 0          # gaps in the estimated frame sequence
+    dropped: int = 0          # gaps in the frame sequence (the driver's; opencv: estimated)
+    corrupt: int = 0          # buffers the driver flagged as in error (V4L2_BUF_FLAG_ERROR), skipped
     lost: int = 0             # times the camera stopped delivering
     reopen_attempts: int = 0
     reopened: int = 0
@@ -103,17 +113,23 @@ class V4L2Camera:
     locate: called on every open() for the node to open now (e.g. drivers.sysfs.locate by
       serial or USB port), so a camera replugged under another /dev/videoN is found there;
       it raises SourceError when the camera is not plugged in. None: always ``device``.
-    capture: makes the capture object from the node (default OpenCV's CAP_V4L2 backend;
-      tests give a stand-in with the same isOpened/set/get/grab/retrieve/release).
+    backend: "ioctl" (drivers/v4l2_ioctl.py: the driver's own buffer sequence and timestamp;
+      MJPG frames come out as EncodedFrame) or "opencv" (CAP_V4L2; sequence estimated).
+    capture: makes the OpenCV capture object from the node (the opencv backend; tests give a
+      stand-in with the same isOpened/set/get/grab/retrieve/release). Given, it implies opencv.
     """
 
     def __init__(self, name: str, device: str | int, width: int = 1280, height: int = 720,
                  fps: float = 30.0, fourcc: str = "MJPG", exposure_us: float | None = None,
                  gain: float | None = None, serial: str = "", buffers: int = 2,
                  read_timeout_ms: int = 1000, locate: Callable[[], str] | None = None,
-                 capture: Callable[[str | int], object] | None = None):
+                 capture: Callable[[str | int], object] | None = None, backend: str = "ioctl"):
         if fourcc not in FOURCCS:
             raise SourceError(f"camera {name}: fourcc {fourcc!r} is not one of {', '.join(FOURCCS)}")
+        backend = "opencv" if capture is not None or isinstance(device, int) else backend
+        if backend not in BACKENDS:
+            raise SourceError(f"camera {name}: backend {backend!r} is not one of {', '.join(BACKENDS)}")
+        self.backend = backend
         self.name, self.device, self.serial = name, device, serial
         self.width, self.height, self.fps, self.fourcc = int(width), int(height), float(fps), fourcc
         self.exposure_us, self.gain = exposure_us, gain
@@ -122,12 +138,15 @@ class V4L2Camera:
         self._capture = capture or (lambda dev: cv2.VideoCapture(dev, cv2.CAP_V4L2))
         self.stats = CameraStats()
         self._cap: cv2.VideoCapture | None = None
+        self._dev: vio.Device | None = None
+        self._buf: vio.Buffer | None = None     # dequeued by grab(), handed back by retrieve()
+        self._clock = vio.BufferClock()         # the buffer's own time and sequence (ioctl)
         self._last_ns: int | None = None
         self._sequence = -1
 
     @property
     def is_open(self) -> bool:
-        return self._cap is not None
+        return self._cap is not None or self._dev is not None
 
     def open(self) -> None:
         """Open and configure the device; SourceError naming it (and the fix) if that fails."""
@@ -141,6 +160,9 @@ class V4L2Camera:
             if not os.access(dev, os.R_OK | os.W_OK):
                 raise SourceError(f"camera {self.name}: no permission to open {dev}; add the "
                                   f"service user to group 'video' or install udev/99-easyvis.rules")
+        if self.backend == "ioctl":
+            self._open_ioctl(dev)
+            return
         cap = self._capture(dev)
         if not cap.isOpened():
             raise SourceError(f"camera {self.name}: OpenCV's V4L2 backend could not open {dev}; "
@@ -166,17 +188,79 @@ class V4L2Camera:
                               f"`v4l2-ctl -d {dev} --list-formats-ext`")
         self._cap, self._last_ns, self._sequence = cap, None, -1
 
+    def _open_ioctl(self, dev: str) -> None:
+        d = vio.Device(dev)
+        fix = f"check it with `v4l2-ctl -d {dev} --all`"
+        try:
+            d.open()
+        except OSError as e:
+            raise SourceError(f"camera {self.name}: {dev} is not a V4L2 capture device ({e.strerror}); "
+                              f"{fix}") from None
+        try:
+            got = d.set_format(vio.PixFormat(self.width, self.height, self.fourcc))
+            if (got.width, got.height, got.fourcc) != (self.width, self.height, self.fourcc):
+                raise SourceError(f"camera {self.name}: {dev} gives {got.width}x{got.height} "
+                                  f"{got.fourcc}, not the {self.width}x{self.height} {self.fourcc} asked; "
+                                  f"list its modes with `v4l2-ctl -d {dev} --list-formats-ext`")
+            fps = d.set_fps(self.fps)
+            if fps and abs(fps - self.fps) > 0.01 * self.fps:
+                log.warning("camera %s: %s runs at %.2f fps, not the %.2f asked", self.name, dev, fps,
+                            self.fps, extra={"CAMERA": self.name})
+            if self.exposure_us is not None:
+                d.set_control(vio.CID_EXPOSURE_AUTO, vio.EXPOSURE_MANUAL)
+                if not d.set_control(vio.CID_EXPOSURE_ABSOLUTE, round(self.exposure_us / 100)):
+                    log.warning("camera %s: exposure not accepted", self.name, extra={"CAMERA": self.name})
+            if self.gain is not None and not d.set_control(vio.CID_GAIN, round(self.gain)):
+                log.warning("camera %s: gain not accepted", self.name, extra={"CAMERA": self.name})
+            d.start(max(2, self.buffers))
+        except SourceError:
+            d.close()
+            raise
+        except OSError as e:
+            d.close()
+            raise SourceError(f"camera {self.name}: {e.strerror}; {fix}") from None
+        self._dev, self._buf = d, None
+        self._clock.restart()       # STREAMON restarts the driver's count
+
     def close(self) -> None:
         if self._cap is not None:
             self._cap.release()
             self._cap = None
+        if self._dev is not None:
+            self._dev.close()
+            self._dev, self._buf = None, None
 
     def grab(self) -> bool:
         """Dequeue the next buffer (no decode). False if the camera delivered nothing."""
+        if self._dev is not None:
+            return self._grab_ioctl()
         return self._cap is not None and self._cap.grab()
+
+    def _grab_ioctl(self) -> bool:
+        """Wait up to the read timeout for a buffer the driver filled without error."""
+        deadline = time.monotonic() + self.read_timeout_ms / 1e3
+        try:
+            while True:
+                buf = self._dev.dequeue()
+                if buf is None:
+                    left = deadline - time.monotonic()
+                    if left <= 0 or not self._dev.wait(left):
+                        return False
+                    continue
+                if buf.error or buf.bytesused == 0:
+                    self.stats.corrupt += 1
+                    self._clock.skip(buf)
+                    self._dev.requeue(buf.index)
+                    continue
+                self._buf = buf
+                return True
+        except OSError:
+            return False        # unplugged: ENODEV; the source closes it and looks for it again
 
     def retrieve(self) -> Frame | None:
         """Decode the grabbed buffer into a Frame with its monotonic capture_ns; None on failure."""
+        if self._dev is not None:
+            return self._retrieve_ioctl()
         if self._cap is None:
             return None
         ok, image = self._cap.retrieve()
@@ -197,13 +281,35 @@ class V4L2Camera:
         self.stats.frames += 1
         return Frame(self.name, image, t_ns, self._sequence)
 
+    def _retrieve_ioctl(self) -> Frame | None:
+        buf, self._buf = self._buf, None
+        if buf is None:
+            return None
+        try:
+            data = self._dev.data(buf)
+            self._dev.requeue(buf.index)
+        except (OSError, ValueError, IndexError):
+            return None
+        dropped, untimed = self._clock.dropped, self._clock.untimed
+        t_ns, seq = self._clock.stamp(buf, time.monotonic_ns(), time.time_ns())
+        self.stats.dropped += self._clock.dropped - dropped
+        self.stats.untimed += self._clock.untimed - untimed
+        self.stats.frames += 1
+        if self.fourcc == "MJPG":
+            return EncodedFrame(self.name, data, t_ns, seq)
+        if len(data) < self.width * self.height * 2:
+            return None
+        yuyv = np.frombuffer(data, np.uint8, self.width * self.height * 2).reshape(self.height, self.width, 2)
+        return Frame(self.name, cv2.cvtColor(yuyv, cv2.COLOR_YUV2BGR_YUYV), t_ns, seq)
+
     def renumber(self, offset: int) -> None:
         """Shift the frame sequence by offset (re-alignment to a trigger's pulse count)."""
         self._sequence += offset
+        self._clock.offset += offset
 
     def info(self) -> CameraInfo:
         return CameraInfo(self.name, self.width, self.height, self.fps, str(self.device),
-                          self.serial, {"fourcc": self.fourcc, "open": self.is_open})
+                          self.serial, {"fourcc": self.fourcc, "open": self.is_open, "backend": self.backend})
 
 
 class V4L2Source:
@@ -212,7 +318,9 @@ class V4L2Source:
     sync: SoftwareSync / HardwareSync over the camera names; default a
       SoftwareSync with half the frame period as tolerance (HardwareSync when a
       trigger is given).
-    trigger: a drivers.usb.HardwareTrigger started after every camera streams.
+    trigger: a drivers.usb.HardwareTrigger (or ArrayTriggers) started after every camera
+      streams. If it cannot start (the array's USB side unplugged) open() fails, unless
+      wait_for_cameras: then it is logged and tried again with the cameras' back-off.
     require_all: open() fails unless every camera opens; otherwise the missing
       ones are retried with back-off (at least one must open).
     wait_for_cameras: open() fails for no camera, even with none there: each missing one
@@ -239,6 +347,26 @@ class V4L2Source:
         self._ready: deque[FrameSet] = deque()
         self._last_set: FrameSet | None = None
         self._realign: set[str] = set()
+        self._trigger_backoff = Backoff(backoff_initial_s, backoff_max_s)
+        self._trigger_error = ""
+
+    def _start_trigger(self, count: bool = True) -> bool:
+        """Start the trigger if it is not running; False (logged, retried later) if it fails."""
+        if self.trigger is None or getattr(self.trigger, "running", False):
+            return True
+        try:
+            self.trigger.start()
+        except SourceError as e:
+            if count and str(e) != self._trigger_error:
+                log.warning("hardware trigger not started, retrying with back-off: %s", e)
+            self._trigger_error = str(e)
+            self._trigger_backoff.failed(self.clock())
+            return False
+        if self._trigger_error:
+            log.info("hardware trigger started after %d attempt(s)", self._trigger_backoff.failures)
+        self._trigger_error = ""
+        self._trigger_backoff.reset()
+        return True
 
     def open(self) -> None:
         errors = []
@@ -254,12 +382,16 @@ class V4L2Source:
         if errors and not self.wait_for_cameras and (self.require_all or len(errors) == len(self.cameras)):
             self.close()
             raise SourceError("\n".join(errors))
-        if self.trigger is not None:
-            self.trigger.start()
+        if not self._start_trigger(count=self.wait_for_cameras) and not self.wait_for_cameras:
+            self.close()
+            raise SourceError(self._trigger_error)
 
     def close(self) -> None:
         if self.trigger is not None and getattr(self.trigger, "running", False):
-            self.trigger.stop()
+            try:
+                self.trigger.stop()
+            except SourceError as e:     # its USB side already gone: nothing to stop
+                log.warning("hardware trigger not stopped: %s", e)
         for cam in self.cameras:
             cam.close()
 
@@ -268,6 +400,21 @@ class V4L2Source:
 
     def stats(self) -> dict[str, CameraStats]:
         return {c.name: c.stats for c in self.cameras}
+
+    def sync_counts(self) -> dict[str, dict[str, int]]:
+        """Per camera, what the live sync figures show beside the frame sets' own: the driver's
+        dropped and corrupt buffers, frames late for their set, and with the trigger those out
+        of the tolerance and the pulse slips (drivers.sync.SyncMeter.figures' counts)."""
+        st = self.sync.stats
+        out = {}
+        for c in self.cameras:
+            row = {"driver_dropped": c.stats.dropped, "corrupt": c.stats.corrupt,
+                   "late": st.late.get(c.name, 0)}
+            if isinstance(self.sync, HardwareSync):
+                row["out_of_tolerance"] = st.out_of_tolerance.get(c.name, 0)
+                row["slips"] = st.slips.get(c.name, 0)
+            out[c.name] = row
+        return out
 
     def missing(self) -> dict[str, str]:
         """The cameras not open now, each with why (its last error)."""
@@ -304,6 +451,7 @@ class V4L2Source:
         if frame.camera not in self._realign or not isinstance(self.sync, HardwareSync):
             return frame
         self._realign.discard(frame.camera)
+        self.sync.reset_camera(frame.camera)
         if self._last_set is None:
             return frame
         pulses = round((frame.capture_ns - self._last_set.capture_ns) / self._period_ns)
@@ -316,6 +464,8 @@ class V4L2Source:
         deadline = self.clock() + int(timeout_s * 1e9)
         while not self._ready:
             self._reopen_due()
+            if self.trigger is not None and self._trigger_error and self._trigger_backoff.due(self.clock()):
+                self._start_trigger()
             live = [c for c in self.cameras if c.is_open]
             if not live:
                 wake = min(b.next_ns for b in self._backoff.values())

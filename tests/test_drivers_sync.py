@@ -186,3 +186,119 @@ def test_frameset_images_decodes_only_what_is_read_and_exactly():
     assert out[3] is None and frames[3].decoded          # bad bytes: tried once, None
     assert out[4] is None                                 # missing view
     assert np.array_equal(fs.images()[1], cv2.imdecode(np.frombuffer(jpegs[1], np.uint8), cv2.IMREAD_COLOR))
+
+
+def pulses(cams: dict[str, int], n: int, skip: dict[str, int] | None = None, t0: int = 1_000 * MS) -> list[Frame]:
+    """Triggered frames: pulse k at t0 + k * PERIOD, camera c numbering its frames from 0 and
+    exposed cams[c] ns after the pulse; skip[c] = k: that camera misses pulse k (its sequence
+    then runs one behind the others)."""
+    out = []
+    for cam, off in cams.items():
+        seq = 0
+        for k in range(n):
+            if skip and skip.get(cam) == k:
+                continue
+            out.append(frame(cam, t0 + k * PERIOD + off, seq))
+            seq += 1
+    return sorted(out, key=lambda f: (f.capture_ns, f.camera))
+
+
+def test_hardware_sync_takes_out_a_frame_not_exposed_with_the_others():
+    sync = HardwareSync(["a", "b", "c"], tolerance_ns=2 * MS, period_ns=PERIOD)
+    frames = pulses({"a": 0, "b": 300_000, "c": 100_000}, 6)
+    # c's frame 3 came 9 ms late: not a pulse off, not with the others either.
+    frames = [frame("c", f.capture_ns + 9 * MS, 3) if (f.camera, f.sequence) == ("c", 3) else f for f in frames]
+    sets = sync.push_many(frames) + sync.flush()
+    assert [(fs.sequence, fs.missing) for fs in sets] == [(0, ()), (1, ()), (2, ()), (3, ("c",)), (4, ()), (5, ())]
+    assert sync.stats.out_of_tolerance == {"a": 0, "b": 0, "c": 1} and sync.stats.slips["c"] == 0
+    assert max(abs(s) for fs in sets for s in fs.skew_ns) <= 300_000
+
+
+def test_hardware_sync_renumbers_a_camera_that_missed_a_pulse():
+    """b misses pulse 2: from then on its frame N is pulse N+1. The set of pulse 2 shows it a
+    period late; it is renumbered by one, and every later set is whole and in step again."""
+    sync = HardwareSync(["a", "b", "c"], max_lag=2, tolerance_ns=2 * MS, period_ns=PERIOD)
+    sets = sync.push_many(pulses({"a": 0, "b": 50_000, "c": -50_000}, 10, skip={"b": 2})) + sync.flush()
+    assert [fs.sequence for fs in sets] == list(range(10))
+    assert [fs.missing for fs in sets] == [(), (), ("b",)] + [()] * 7
+    assert sync.stats.slips == {"a": 0, "b": 1, "c": 0} and sync.offsets["b"] == 1
+    assert sync.stats.out_of_tolerance["b"] == 0
+    assert all(abs(s) <= 50_000 for fs in sets for s in fs.skew_ns)
+    # A reopened camera is numbered afresh by its source: its correction is forgotten.
+    sync.reset_camera("b")
+    assert sync.offsets["b"] == 0
+
+
+def test_hardware_sync_without_tolerance_groups_by_sequence_alone():
+    sync = HardwareSync(["a", "b", "c"])
+    sets = sync.push_many(pulses({"a": 0, "b": 0, "c": 0}, 5, skip={"b": 2})) + sync.flush()
+    # Without the check, b's frames stay one pulse off from set 2 on (what the check is for).
+    assert sets[3].skew_ns[1] == PERIOD and sync.stats.slips["b"] == 0
+
+
+def test_sync_meter_skew_drift_jitter_and_drops():
+    from drivers.sync import SyncMeter
+
+    meter = SyncMeter(["a", "b", "c"], tolerance_ns=4 * MS, window=300)
+    rng = np.random.default_rng(1)
+    for k in range(300):
+        t = 1_000 * MS + k * PERIOD
+        drift = int(k / 299 * 6 * MS)                      # c walks 6 ms away over 10 s
+        frames = [frame("a", t + int(rng.normal(0, 200_000)), k), frame("b", t + 1 * MS, k),
+                  None if k in (100, 101, 102) else frame("c", t + drift, k)]
+        meter.update(make_frameset(k, ("a", "b", "c"), frames))
+    fig = meter.figures()
+    a, b, c = (fig.cameras[x] for x in "abc")
+    assert a.frames == 300 and c.frames == 297 and c.dropped == 3 and a.dropped == 0
+    assert a.interval_ms == pytest.approx(33.33, abs=0.05) and a.jitter_ms == pytest.approx(0.28, abs=0.05)
+    assert b.jitter_ms == pytest.approx(0.0, abs=1e-6) and b.skew_ms == pytest.approx(0.0, abs=0.6)
+    assert c.drift_ms == pytest.approx(4.0, abs=0.5)      # median of the last third less the first's
+    # its last frames are 6 ms off too: over the tolerance at p95, not at the median
+    assert [(w.camera, w.kind) for w in fig.warnings] == [("c", "skew_p95"), ("c", "drift")]
+    assert fig.span_s == pytest.approx(299 * PERIOD / 1e9, abs=0.01)   # set times: medians of the views
+    d = fig.to_dict()
+    assert d["cameras"]["c"]["dropped"] == 3 and d["warnings"][1]["kind"] == "drift"
+    assert fig.line().startswith("skew_ms a=")
+
+
+def test_sync_meter_warns_of_a_counter_only_while_it_grows():
+    from drivers.sync import SyncMeter
+
+    meter = SyncMeter(["a", "b"], tolerance_ns=4 * MS, window=10)
+
+    def feed(n, start):
+        for k in range(start, start + n):
+            meter.update(make_frameset(k, ("a", "b"), [frame("a", k * PERIOD, k), frame("b", k * PERIOD, k)]))
+
+    feed(10, 0)
+    assert meter.figures({"a": {"slips": 0}}).warnings == ()
+    feed(1, 10)
+    assert [w.kind for w in meter.figures({"a": {"slips": 1}}).warnings] == ["slips"]
+    feed(5, 11)
+    assert [w.kind for w in meter.figures({"a": {"slips": 1}}).warnings] == ["slips"]   # still in the window
+    feed(10, 16)
+    assert meter.figures({"a": {"slips": 1}}).warnings == ()                           # it left the window
+
+
+def test_caliscope_sync_figures(caliscope_dir):
+    """The real recording's frame sets: per-camera skew and interval as the live stats show them."""
+    from drivers.replay import load_recording
+    from drivers.sync import sync_figures
+
+    rec = load_recording(caliscope_dir / "calibration" / "extrinsic")
+    frames = sorted((Frame(r.camera, IMG, r.capture_ns, r.sequence)
+                     for _, rows in rec.sets for r in rows.values()), key=lambda f: f.capture_ns)
+    sync = SoftwareSync(rec.cameras, tolerance_ns=50 * MS)
+    sets = sync.push_many(frames) + sync.flush()
+    fig = sync_figures(sets, rec.cameras, 50 * MS)
+    assert {c: v.frames for c, v in fig.cameras.items()} == {c: 57 for c in rec.cameras}
+    assert all(v.dropped == 0 for v in fig.cameras.values())
+    assert all(v.interval_ms == pytest.approx(166.8, abs=0.3) for v in fig.cameras.values())
+    # Four views around their median: each camera's median offset is under 0.1 ms, its p95 3.7-8.8 ms
+    # (software-synced at 6 fps; the views of one set spread up to 19.9 ms).
+    assert fig.worst == "cam_3" and abs(fig.skew_ms) < 0.1 and 3.0 < fig.skew_p95_ms < 10.0
+    assert all(abs(v.drift_ms) < 0.5 for v in fig.cameras.values())
+    assert fig.warnings == ()
+    # The same sets against a 1 ms tolerance: what the journal and STATUS= would say.
+    tight = sync_figures(sets, rec.cameras, 1 * MS)
+    assert {(w.camera, w.kind) for w in tight.warnings} == {(c, "skew_p95") for c in rec.cameras}

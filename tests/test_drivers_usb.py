@@ -92,3 +92,35 @@ def test_vendor_subclass_changes_only_the_request():
     dev = RecordingDevice()
     OtherVendor(dev, rate_hz=50).start()
     assert dev.calls == [(0x41, 0x10, 20000, 0, b"", 500)]
+
+
+def test_array_triggers_start_every_array_and_undo_on_a_failure():
+    from drivers.usb import ArraySpec, ArrayTriggers
+
+    devices = {"left": RecordingDevice(), "right": RecordingDevice()}
+    found = []
+
+    def find(spec):
+        found.append((spec.usb_id, spec.serial))
+        if spec.name not in devices:
+            raise SourceError(f"trocar array {spec.usb_id} serial {spec.serial} not found on USB")
+        return devices[spec.name]
+
+    both = ArrayTriggers([ArraySpec("left", "1d6b:0104", "L1"), ArraySpec("right", "1d6b:0104", "R1")],
+                         rate_hz=30.0, find=find)
+    both.start()
+    assert both.running and found == [("1d6b:0104", "L1"), ("1d6b:0104", "R1")]
+    assert [d.calls[0][:3] for d in devices.values()] == [(0x40, 0x01, 3000)] * 2
+    both.stop()
+    assert not both.running and [d.calls[-1][:2] for d in devices.values()] == [(0x40, 0x02)] * 2
+    # The second array is not there: the first is stopped again, and the error names the array.
+    del devices["right"]
+    devices["left"].calls.clear()
+    with pytest.raises(SourceError) as err:
+        both.start()
+    assert str(err.value) == "array right: trocar array 1d6b:0104 serial R1 not found on USB"
+    assert [c[:2] for c in devices["left"].calls] == [(0x40, 0x01), (0x40, 0x02)] and not both.running
+    with pytest.raises(SourceError, match="list each array under"):
+        ArrayTriggers([], rate_hz=30.0)
+    with pytest.raises(SourceError, match="out of range"):
+        ArrayTriggers([ArraySpec("left", "1d6b:0104")], rate_hz=1000.0)

@@ -27,9 +27,18 @@ def test_a_file_that_is_not_a_camera(tmp_path: Path):
     fake = tmp_path / "video0"
     fake.write_bytes(b"")
     with pytest.raises(SourceError) as err:
-        V4L2Camera("cam0", str(fake)).open()
+        V4L2Camera("cam0", str(fake), backend="opencv").open()
     assert str(err.value) == (f"camera cam0: OpenCV's V4L2 backend could not open {fake}; "
                               f"check it with `v4l2-ctl -d {fake} --all`")
+    # The ioctl backend (the default): a plain file answers no V4L2 ioctl.
+    cam = V4L2Camera("cam0", str(fake))
+    with pytest.raises(SourceError) as err:
+        cam.open()
+    assert str(err.value) == (f"camera cam0: {fake} is not a V4L2 capture device (VIDIOC_QUERYCAP: "
+                              f"Inappropriate ioctl for device); check it with `v4l2-ctl -d {fake} --all`")
+    assert not cam.is_open and cam.grab() is False and cam.retrieve() is None
+    with pytest.raises(SourceError, match="backend 'gst' is not one of ioctl, opencv"):
+        V4L2Camera("cam0", str(fake), backend="gst")
 
 
 def test_bad_fourcc():
@@ -88,7 +97,7 @@ def test_gone_cameras_are_retried_with_backoff():
     # Attempts at about 0, 10, 30, 70, 150 ms: doubling, not spinning.
     assert 3 <= stats.reopen_attempts <= 6, stats.reopen_attempts
     assert stats.reopened == 0 and "/dev/nonexistent0 does not exist" in stats.last_error
-    assert src.describe()[0].extra == {"fourcc": "MJPG", "open": False}
+    assert src.describe()[0].extra == {"fourcc": "MJPG", "open": False, "backend": "ioctl"}
 
 
 def test_default_synchroniser_follows_the_mode():
@@ -198,3 +207,41 @@ def test_no_camera_at_all_is_waited_for_not_an_error():
     assert src.read(timeout_s=0.1) is None
     assert src.missing() == {"cam0": "camera cam0: /dev/nonexistent0 does not exist; is the camera "
                                      "plugged in? (`ls -l /dev/easyvis /dev/video*`)"}
+
+
+class FlakyTrigger:
+    """A trigger whose array's USB side answers only from the n-th start on."""
+
+    def __init__(self, fail: int):
+        self.fail, self.starts, self.running = fail, 0, False
+
+    def start(self):
+        self.starts += 1
+        if self.starts <= self.fail:
+            raise SourceError("array left: trocar array 1d6b:0104 not found on USB")
+        self.running = True
+
+    def stop(self):
+        self.running = False
+
+
+def test_a_trigger_that_cannot_start_fails_open_or_is_retried(caplog):
+    cams = [V4L2Camera("cam0", "/dev/nonexistent0")]
+    strict = V4L2Source(cams, trigger=FlakyTrigger(fail=1), require_all=False, wait_for_cameras=False,
+                        backoff_initial_s=0.01)
+    strict._start_trigger(count=False)      # the cameras are not there; the trigger alone
+    assert strict._trigger_error == "array left: trocar array 1d6b:0104 not found on USB"
+    trig = FlakyTrigger(fail=3)
+    waiting = V4L2Source(cams, trigger=trig, wait_for_cameras=True, backoff_initial_s=0.01)
+    with caplog.at_level("INFO", logger="drivers.v4l2"):
+        waiting.open()                          # the daemon goes on and tries again
+        assert not trig.running
+        waiting.read(timeout_s=0.3)
+    assert trig.running and trig.starts == 4
+    assert caplog.messages.count("hardware trigger not started, retrying with back-off: array left: "
+                                 "trocar array 1d6b:0104 not found on USB") == 1
+    assert "hardware trigger started after 3 attempt(s)" in caplog.messages
+    waiting.close()
+    assert not trig.running
+    assert waiting.sync_counts() == {"cam0": {"driver_dropped": 0, "corrupt": 0, "late": 0,
+                                              "out_of_tolerance": 0, "slips": 0}}
