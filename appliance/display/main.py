@@ -11,32 +11,22 @@ from typing import TextIO
 from aiohttp import web
 
 from appliance.config import ApplianceConfig
-from appliance.config.models import Zenoh
 from appliance.display.access import Access
 from appliance.display.hub import client_of
 from appliance.display.orbit import Orbit
 from appliance.display.server import Gateway, tls_context
 from appliance.errors import ConfigError
+from appliance.publish.publisher import daemon_endpoints
 from appliance.service.notify import Notifier, Watchdog
 
 log = logging.getLogger(__name__)
-
-
-def daemon_endpoints(z: Zenoh) -> list[str]:
-    """Where the daemon of this config is reached: its listen endpoints (wildcards as loopback), else its router."""
-    if z.mode == "peer" and z.listen:
-        return [ep.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]") for ep in z.listen]
-    if z.connect:
-        return list(z.connect)
-    raise ConfigError("display: the config names no endpoint to reach the daemon: set display.connect "
-                      "or give --connect tcp/HOST:7447")
 
 
 def gateway_for(cfg: ApplianceConfig, endpoints: list[str] | None = None,
                 env: dict[str, str] | None = None) -> Gateway:
     """The gateway a config describes (``endpoints`` overrides display.connect / zenoh.listen)."""
     d = cfg.display
-    eps = list(endpoints or d.connect or daemon_endpoints(cfg.zenoh))
+    eps = list(endpoints or d.connect or daemon_endpoints(cfg.zenoh, "set display.connect or give --connect tcp/HOST:7447"))
     views = {vp.name: Orbit.from_eye(vp.eye, vp.target, vp.fov_deg) for vp in cfg.render.viewpoints}
     return Gateway(d, client_of(cfg.zenoh, eps), views, Access.from_config(d, env), resolve=cfg.resolve)
 

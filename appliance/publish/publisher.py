@@ -130,6 +130,16 @@ def zenoh_config(cfg: Zenoh, resolve: Callable[[str], object] | None = None,
                           f"fix [zenoh] in the config") from None
 
 
+def daemon_endpoints(cfg: Zenoh, fix: str = "give --connect tcp/HOST:7447") -> list[str]:
+    """Where a client of this config (watch, display) reaches the daemon: its listen endpoints
+    (wildcard hosts as loopback), else the router it connects to; ``fix`` ends the error."""
+    if cfg.mode == "peer" and cfg.listen:
+        return [ep.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]") for ep in cfg.listen]
+    if cfg.connect:
+        return list(cfg.connect)
+    raise ConfigError(f"zenoh: the config names no endpoint to reach the daemon: {fix}")
+
+
 def open_session(cfg: Zenoh, resolve: Callable[[str], object] | None = None,
                  base: str | None = None) -> zenoh.Session:
     """``zenoh.open(zenoh_config(cfg))``, with a ConfigError that says what to fix."""

@@ -40,7 +40,7 @@ from pydantic import ValidationError
 from appliance.config.models import Zenoh
 from appliance.config.security import ZenohAuth, ZenohTls
 from appliance.errors import ConfigError
-from appliance.publish.publisher import check_endpoint, open_session
+from appliance.publish.publisher import check_endpoint, daemon_endpoints, open_session  # noqa: F401 (daemon_endpoints: for the CLI)
 from appliance.publish.schema import ControlMessage, FrameMeta, StatsMessage
 
 QUEUE_MAX = 2000          # samples waiting for the main thread; beyond this watch drops (and says so)
@@ -48,16 +48,6 @@ REPLY_TIMEOUT_S = 2.0
 ALIVE_WAIT_S = 1.0
 _LOOPBACK = ("127.", "localhost", "[::1]", "::1")
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,63}$")
-
-
-def daemon_endpoints(cfg: Zenoh) -> list[str]:
-    """Where to reach the daemon: its listen endpoints (wildcard hosts -> loopback), else its router."""
-    if cfg.mode == "peer" and cfg.listen:
-        return [ep.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]") for ep in cfg.listen]
-    if cfg.connect:
-        return list(cfg.connect)
-    raise ConfigError("zenoh: the config names no endpoint to reach the daemon: give --connect "
-                      "tcp/HOST:7447")
 
 
 def same_host(endpoints: list[str]) -> bool:
