@@ -12,6 +12,7 @@ from appliance import report_file
 from appliance.cli.bench_eval import register_bench_detector, register_bench_pipeline, register_eval_reconstruction
 from appliance.cli.background import register as register_background
 from appliance.cli.calibrate import register as register_calibrate
+from appliance.cli.certs import register as register_certs
 from appliance.cli.common import training_venv, with_config
 from appliance.cli.dataset import register as register_dataset
 from appliance.cli.display import register_display
@@ -198,6 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     register_session(sub)
     register_background(sub)
     register_display(sub)
+    register_certs(sub)
     return p
 
 

@@ -73,10 +73,25 @@ def limit_malloc_arenas(n: int = 2) -> None:
         pass
 
 
+def refuse_open_network(cfg: ApplianceConfig) -> None:
+    """StartError when the session would listen or connect beyond loopback without TLS and
+    ``zenoh.insecure`` does not say it is meant: anyone on that network could then move the
+    views and publish poses the displays would show, and a warning in the journal is read
+    after the fact, if at all."""
+    from appliance.errors import StartError
+    from appliance.publish.security import exposure
+
+    text = exposure(cfg.zenoh)
+    if text and not cfg.zenoh.insecure:
+        raise StartError(f"refusing to start: {text.removeprefix('zenoh: ')}")
+
+
 def run(cfg: ApplianceConfig, duration_s: float | None = None, quiet: bool = False,
         publish: bool = True) -> int:
     limit_malloc_arenas()
     setup_logging()
+    if publish:
+        refuse_open_network(cfg)        # before the minutes of rendering the simulated box
     notifier = Notifier()
     watchdog = Watchdog(notifier)
     notifier.status("starting: building the camera source and the model")
