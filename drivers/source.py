@@ -120,6 +120,9 @@ class CameraSource(Protocol):
 
     read() returns None on timeout (no frames at all) and raises SourceError on a
     fatal fault; a single camera's fault shows up as a missing view instead.
+    Optional: ``sync_counts()`` -> {camera: {counter: n}}, a source's own sync counters
+    since open (V4L2Source: the driver's drops, late frames, trigger slips), shown in the
+    sync figures beside what the frame sets say.
     """
 
     def open(self) -> None: ...

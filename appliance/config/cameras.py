@@ -74,11 +74,18 @@ class V4L2Source(Strict):
     gain: float | None = Field(None, description=(
         "manual gain in the driver's raw units; unset: the cameras' own"))
     sync: Literal["hardware", "software"] = Field("software", description=(
-        "how frames form a frame set: hardware, by the array's trigger count; software, by "
-        "timestamp, which any USB camera allows"))
+        "how frames form a frame set: hardware, by the driver's frame sequence under the arrays' "
+        "common trigger (started over USB from `arrays`, which it needs); software, by the "
+        "driver's buffer timestamp, which any USB camera allows"))
     sync_tolerance_ms: float = Field(8.0, gt=0, description=(
         "software sync: frames within this of each other are one frame set, ms; about a quarter "
-        "of a 30 fps frame interval"))
+        "of a 30 fps frame interval. hardware: a frame further than this from its set's other "
+        "views is taken out of it. Both: a camera's skew or drift over it is a warning in the "
+        "journal, STATUS= and doctor"))
+    backend: Literal["ioctl", "opencv"] = Field("ioctl", description=(
+        "how frames are read: ioctl, V4L2's own buffers (the driver's frame sequence and "
+        "timestamp; MJPEG decoded only when used); opencv, OpenCV's capture, which hides both "
+        "(sequence guessed from the timestamps): a fallback for a camera the first fails on"))
     sysfs_root: str = Field("/sys", description=(
         "where sysfs is mounted, read to match cameras to slots; changed only by tests"))
     reopen_max_s: float = Field(5.0, gt=0, le=300, description=(

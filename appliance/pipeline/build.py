@@ -84,14 +84,51 @@ def build_v4l2(cfg: ApplianceConfig, strict: bool = False):
         locate = None if c.device else partial(sysfs.locate, wanted[c.name], root=v.sysfs_root, slot=c.name)
         cams.append(V4L2Camera(c.name, c.device or wanted[c.name], width=v.width, height=v.height, fps=v.fps,
                                fourcc=v.fourcc, exposure_us=v.exposure, gain=v.gain, serial=c.serial,
-                               locate=locate))
-    sync = None
-    if v.sync == "software":
-        from drivers.sync import SoftwareSync
-
-        sync = SoftwareSync([c.name for c in v.cameras], int(v.sync_tolerance_ms * 1e6))
-    return V4L2Source(cams, sync=sync, require_all=strict, wait_for_cameras=not strict,
+                               locate=locate, backend=v.backend))
+    sync, trigger = build_sync(cfg)
+    return V4L2Source(cams, sync=sync, trigger=trigger, require_all=strict, wait_for_cameras=not strict,
                       backoff_max_s=v.reopen_max_s)
+
+
+def sync_tolerance_ns(cfg: ApplianceConfig, fps: float) -> int:
+    """The sync tolerance the live stats and doctor compare skew with: source.v4l2's for USB
+    cameras; half a frame period for the simulated array and recordings."""
+    if cfg.source.type == "v4l2":
+        return int(cfg.source.v4l2.sync_tolerance_ms * 1e6)
+    return int(0.5e9 / max(fps, 1e-3))
+
+
+def build_sync(cfg: ApplianceConfig):
+    """(synchroniser, trigger) of source.v4l2: software, by the buffer timestamps within the
+    tolerance, no trigger; hardware, by the driver's frame sequence under the trigger of every
+    array in source.v4l2.arrays (a ConfigError when none is listed), a frame further than the
+    tolerance from its set taken out, a camera that missed a pulse renumbered."""
+    from drivers.source import SourceError
+    from drivers.sync import HardwareSync, SoftwareSync
+
+    v = cfg.source.v4l2
+    names = [c.name for c in v.cameras]
+    tol = int(v.sync_tolerance_ms * 1e6)
+    if v.sync == "software":
+        return SoftwareSync(names, tol), None
+    if not v.arrays:
+        raise ConfigError("source.v4l2.sync = \"hardware\" needs the trocar arrays' USB devices: add a "
+                          "[[source.v4l2.arrays]] per array (name, vid, pid, serial; `appliance doctor` "
+                          "checks them), or set sync = \"software\"")
+    from drivers.usb import ArraySpec, ArrayTriggers
+
+    period = int(1e9 / v.fps)
+    if tol * 2 >= period:
+        raise ConfigError(f"source.v4l2.sync_tolerance_ms = {v.sync_tolerance_ms:g}: with the trigger it must be "
+                          f"under half the frame period ({period / 2e6:.1f} ms at {v.fps:g} fps), or a frame "
+                          f"a pulse late would pass as on time")
+    try:
+        trigger = ArrayTriggers([ArraySpec(a.name, f"{a.vid:04x}:{a.pid:04x}", a.serial) for a in v.arrays],
+                                rate_hz=v.fps)
+    except SourceError as exc:
+        raise ConfigError(f"source.v4l2: {exc}") from None
+    return HardwareSync(names, tolerance_ns=tol, period_ns=period,
+                        max_wait_ns=max(200_000_000, 3 * period)), trigger
 
 
 def check_rig(cfg: ApplianceConfig, rig: Rig, cameras: list[str]) -> None:

@@ -30,7 +30,8 @@ from appliance.publish.publisher import Publisher
 from appliance.reconstruct.reconstructor import Reconstruction, Reconstructor
 from appliance.render.novel import NovelViews, load_background
 from appliance.render.background_file import BackgroundFile
-from appliance.pipeline.build import build_detector, build_rig, build_source, check_rig, viewpoint_bounds
+from appliance.pipeline.build import (build_detector, build_rig, build_source, check_rig, sync_tolerance_ns,
+                                      viewpoint_bounds)
 from appliance.publish.schema import FrameMeta, StatsMessage
 from appliance.pipeline.stats import Degrader, LoopStats
 from appliance.reconstruct.track import Tracker
@@ -89,7 +90,10 @@ class Pipeline:
         self.tracker = Tracker.from_config(cfg)
         self.scorer = SessionScorer.from_config(cfg)   # training sessions: idle until one starts
         self.publisher = publisher
-        self.stats = LoopStats(self.rig.names, cfg.pipeline.warmup_frames)
+        fps = min((c.fps for c in source.describe() if c.fps), default=30.0)
+        self.stats = LoopStats(self.rig.names, cfg.pipeline.warmup_frames,
+                               sync_tolerance_ns=sync_tolerance_ns(cfg, fps),
+                               sync_counts=getattr(source, "sync_counts", None))
         self.degrader = Degrader(cfg.pipeline.budget_ms)
         self.frames, self.scenes = Mailbox(), Mailbox()
         self.stop = threading.Event()
@@ -125,6 +129,7 @@ class Pipeline:
             # acquire = capture -> frame set in hand (sync, transfer; decode too for sources that
             # deliver pixels), not the wait. MJPEG frames decode in step(), only if not dropped.
             self.stats.arrived(fs.missing)
+            self.stats.synced(fs)
             if len(fs.missing) == len(fs.cameras):
                 continue        # no view: nothing to detect, and not a frame set processed
             self.stats.time("acquire", (time.monotonic_ns() - fs.capture_ns) / 1e6)

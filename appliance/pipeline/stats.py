@@ -10,6 +10,7 @@ import threading
 import time
 
 import numpy as np
+from drivers.sync import SyncMeter
 
 # decode: JPEG (MJPEG) frames that reach the loop still encoded; 0 for sources that deliver pixels
 STAGES = ("acquire", "decode", "detect", "reconstruct", "render", "publish")
@@ -35,7 +36,11 @@ class Ring:
 
 
 class LoopStats:
-    def __init__(self, cameras: list[str], warmup: int = 10):
+    """sync_tolerance_ns: what the sync figures (drivers.sync.SyncMeter, the same as doctor's)
+    compare with; sync_counts: the source's own per-camera counters (V4L2Source.sync_counts)."""
+
+    def __init__(self, cameras: list[str], warmup: int = 10, sync_tolerance_ns: int = 16_666_666,
+                 sync_counts=None, sync_window: int = 300):
         self.t0 = time.monotonic()
         self.lock = threading.Lock()
         self.stage = {s: Ring() for s in STAGES}
@@ -53,6 +58,18 @@ class LoopStats:
         self.note = ""
         self._done: collections.deque[float] = collections.deque(maxlen=4096)   # when, for the rate
         self.fps = 0.0
+        self.sync = SyncMeter(self.cameras, sync_tolerance_ns, window=sync_window)
+        self.sync_counts = sync_counts
+
+    def synced(self, frameset) -> None:
+        """A frame set came from the source (each one, before any is dropped): skew, intervals, drops."""
+        with self.lock:
+            self.sync.update(frameset)
+
+    def sync_figures(self):
+        counts = self.sync_counts() if self.sync_counts is not None else None
+        with self.lock:
+            return self.sync.figures(counts)
 
     def time(self, stage: str, ms: float) -> None:
         if self.processed >= self.warmup:
@@ -120,6 +137,7 @@ class LoopStats:
             bpe = self.bpe.summary()[0]
         gone_s = self.views_gone_s()
         fps = self.tick_rate()
+        sync = self.sync_figures().to_dict()
         with self.lock:
             return {"box": box, "uptime_s": round(time.monotonic() - self.t0, 1),
                     "frames_in": self.frames_in, "frames_processed": self.processed,
@@ -131,7 +149,7 @@ class LoopStats:
                     "frames_empty": self.empty,
                     "views_now": len(self.cameras) - len(self.missing_now),
                     "missing_now": list(self.missing_now),
-                    "no_views_s": None if gone_s is None else round(gone_s, 1)}
+                    "no_views_s": None if gone_s is None else round(gone_s, 1), "sync": sync}
 
     def line(self, snap: dict) -> str:
         st = " ".join(f"{k}={v['median_ms']:.1f}/{v['p99_ms']:.1f}" for k, v in snap["stages"].items())
@@ -146,7 +164,18 @@ class LoopStats:
         return (f"{snap['fps']:5.1f} fps | in {snap['frames_in']} done {snap['frames_processed']}{guided} "
                 f"dropped {snap['frames_dropped']} late {snap['deadline_misses']} L{snap['degrade_level']} | "
                 f"latency {snap['latency']['median_ms']:.1f}/{snap['latency']['p99_ms']:.1f} ms | "
-                f"ms med/p99 {st} | BPE {bpe} | missing views {miss}")
+                f"ms med/p99 {st} | BPE {bpe} | missing views {miss}{sync_text(snap.get('sync'))}")
+
+
+def sync_text(sync: dict | None) -> str:
+    """`` | skew 0.42 ms (cam3)``, and `` SYNC: <first warning> (+N)`` while one is over the tolerance."""
+    if not sync or sync.get("skew_ms") is None:
+        return ""
+    out = f" | skew {abs(sync['skew_ms']):.2f} ms ({sync['worst']})"
+    warns = sync.get("warnings") or []
+    if warns:
+        out += f" SYNC: {warns[0]['text']}" + (f" (+{len(warns) - 1})" if len(warns) > 1 else "")
+    return out
 
 
 class Degrader:

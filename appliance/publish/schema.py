@@ -18,7 +18,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-SCHEMA_VERSION = 3  # 2: ToolPose.port_mm; 3: StatsMessage.controls
+SCHEMA_VERSION = 4  # 2: ToolPose.port_mm; 3: StatsMessage.controls; 4: StatsMessage.sync
 
 
 class _Msg(BaseModel):
@@ -70,6 +70,42 @@ class StageStats(_Msg):
     p99_ms: float
 
 
+class CameraSyncStats(_Msg):
+    """One camera's sync over the last frame sets (drivers.sync.CameraSync; ms, None: not
+    measurable): median and p95 of its offset from its set's reference time, how far that
+    moved across the window, its frame interval's median and standard deviation, and the
+    frames of its own sequence that reached no frame set since start."""
+
+    frames: int
+    skew_ms: float | None
+    skew_p95_ms: float | None
+    drift_ms: float | None
+    interval_ms: float | None
+    jitter_ms: float | None
+    dropped: int
+
+
+class SyncWarningMsg(_Msg):
+    camera: str
+    kind: str        # skew, skew_p95, drift, out_of_tolerance, slips
+    text: str
+
+
+class SyncReport(_Msg):
+    """The source's sync, as `appliance doctor`'s sync line computes it (drivers.sync.SyncMeter)."""
+
+    tolerance_ms: float
+    span_s: float                            # capture time the window covers
+    worst: str | None                        # the camera with the largest median skew
+    skew_ms: float | None
+    skew_p95_ms: float | None
+    cameras: dict[str, CameraSyncStats]
+    # the source's own counters per camera since start (V4L2: driver_dropped, corrupt, late;
+    # with the trigger out_of_tolerance, slips)
+    counts: dict[str, dict[str, int]] = {}
+    warnings: list[SyncWarningMsg] = []      # over the tolerance now: journal and STATUS= too
+
+
 class StatsMessage(_Msg):
     v: int = SCHEMA_VERSION
     box: str
@@ -95,6 +131,7 @@ class StatsMessage(_Msg):
     views_now: int | None = None             # views in the newest frame set (0: none came)
     missing_now: list[str] = []              # cameras missing from it
     no_views_s: float | None = None          # how long no view has come; None while views come
+    sync: SyncReport | None = None           # per-camera skew, drift, interval jitter, drops
 
 
 CONTROL_MAX_MM = 100_000.0      # no box is 100 m across; the daemon bounds eye and target far tighter

@@ -39,8 +39,36 @@ def status_line(snap: dict, n_views: int) -> str:
     views = ""
     if snap.get("missing_now"):
         views = f", {snap['views_now']}/{n_views} views ({', '.join(snap['missing_now'])} missing)"
+    warns = (snap.get("sync") or {}).get("warnings") or []
+    sync = ""
+    if warns:
+        sync = f"; SYNC: {warns[0]['text']}" + (f" (+{len(warns) - 1} more)" if len(warns) > 1 else "")
     return (f"{snap['fps']:.1f} frame sets/s{views}, latency {snap['latency']['median_ms']:.0f} ms, "
-            f"L{snap['degrade_level']}, dropped {snap['frames_dropped']}")
+            f"L{snap['degrade_level']}, dropped {snap['frames_dropped']}{sync}")
+
+
+class SyncLog:
+    """Journal lines for the sync figures' warnings (a camera's skew or drift over the tolerance,
+    frames out of it, trigger slips): one when a warning starts, again every ``repeat_s`` while it
+    lasts, one when it clears. Keyed by camera and kind, so a figure that moves each second is
+    not a new line each second."""
+
+    def __init__(self, repeat_s: float = 60.0, clock=time.monotonic):
+        self.repeat_s, self.clock = repeat_s, clock
+        self.active: dict[tuple[str, str], float] = {}     # (camera, kind) -> last logged
+
+    def update(self, sync: dict | None) -> None:
+        now = self.clock()
+        warns = {(w["camera"], w["kind"]): w["text"] for w in (sync or {}).get("warnings") or []}
+        for key, text in warns.items():
+            last = self.active.get(key)
+            if last is None or now - last >= self.repeat_s:
+                log.warning("sync: %s", text, extra={"CAMERA": key[0]})
+                self.active[key] = now
+        for key in sorted(set(self.active) - set(warns)):
+            del self.active[key]
+            log.info("sync: camera %s back within the tolerance (%s)", key[0], key[1].replace("_", " "),
+                     extra={"CAMERA": key[0]})
 
 
 class ViewLog:
@@ -127,6 +155,7 @@ def run(cfg: ApplianceConfig, duration_s: float | None = None, quiet: bool = Fal
     old = {s: signal.signal(s, _stop) for s in (signal.SIGTERM, signal.SIGINT)}
     state = {"ready": False, "processed": 0}
     views = ViewLog()
+    sync_log = SyncLog()
 
     def on_second(stats):
         snap = stats.model_dump()
@@ -145,6 +174,7 @@ def run(cfg: ApplianceConfig, duration_s: float | None = None, quiet: bool = Fal
             watchdog.maybe_ping()
         state["processed"] = snap["frames_processed"]
         views.update(snap.get("missing_now") or ())
+        sync_log.update(snap.get("sync"))
         notifier.status(status_line(snap, len(pipeline.rig)))
         if not quiet:
             print(pipeline.stats.line(snap), flush=True)

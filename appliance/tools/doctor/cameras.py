@@ -165,12 +165,26 @@ def _capture(source, frames: int) -> Capture:
                 cap.run.append(fs)
             cap.stamps.append([None if f is None else f.capture_ns for f in fs.frames])
             cap.skews.append(fs.skew_ns)
+            cap.timing.append(_timing_only(fs))
     except SourceError as exc:
         cap.error = str(exc)
     finally:
         cap.waited_s = max(time.monotonic() - t0, limit_s if not cap.stamps else 0.0)
         source.close()
+    counts = getattr(source, "sync_counts", None)     # optional in the source protocol
+    cap.counts = counts() if counts is not None else {}
     return cap
+
+
+def _timing_only(fs):
+    """The frame set with its frames' times and sequences but not their images (doctor keeps
+    every set it reads for the sync figures)."""
+    import dataclasses
+
+    from drivers.source import Frame
+
+    frames = tuple(None if f is None else Frame(f.camera, None, f.capture_ns, f.sequence) for f in fs.frames)
+    return dataclasses.replace(fs, frames=frames)
 
 
 def _frames(cap: Capture) -> Check:
@@ -246,29 +260,39 @@ def _exposure(cap: Capture) -> Check:
 
 
 def _sync(cap: Capture, cfg: ApplianceConfig) -> Check:
+    """Sync skew, drift, interval jitter and drops: the same figures as the live stats' ``sync``
+    (drivers.sync.SyncMeter, over every frame set read here as one window)."""
+    from drivers.sync import sync_figures
+
+    from appliance.pipeline.build import sync_tolerance_ns
+
     fps = min(c.fps for c in cap.cameras) or 30.0
-    tol_ms = cfg.source.v4l2.sync_tolerance_ms if cfg.source.type == "v4l2" else 500.0 / fps
+    tol_ns = sync_tolerance_ns(cfg, fps)
     if len(cap.cameras) < 2:
         return Check("sync", PASS, "one camera: nothing to synchronise")
-    per: dict[str, list[int]] = {c.name: [] for c in cap.cameras}
-    for row, skew in zip(cap.stamps, cap.skews):
-        if sum(s is not None for s in row) >= 2:
-            for info, s, k in zip(cap.cameras, row, skew):
-                if s is not None:
-                    per[info.name].append(abs(int(k)))
-    per = {k: v for k, v in per.items() if v}
-    if not per:
-        return Check("sync", SKIP, "no frame set with two views")
-    med = {k: float(np.median(v)) / 1e6 for k, v in per.items()}
-    p95 = float(np.percentile(np.concatenate([np.asarray(v) for v in per.values()]), 95)) / 1e6
-    worst = max(med, key=med.get)
-    data = {"median_ms": {k: round(v, 3) for k, v in med.items()}, "p95_ms": round(p95, 3),
-            "tolerance_ms": tol_ms}
-    detail = f"skew median {med[worst]:.2f} ms at worst ({worst}), p95 {p95:.2f} ms (tolerance {tol_ms:.1f} ms)"
+    fig = sync_figures(cap.timing, [c.name for c in cap.cameras], tol_ns, cap.counts)
+    data = fig.to_dict()
+    if fig.worst is None:
+        return Check("sync", SKIP, "no frame set with two views", data=data)
+    worst = fig.worst
+    cam = fig.cameras[worst]
+    detail = (f"skew median {abs(cam.skew_ms):.2f} ms at worst ({worst}), p95 {fig.skew_p95_ms:.2f} ms "
+              f"(tolerance {fig.tolerance_ms:.1f} ms)")
+    drifts = [abs(c.drift_ms) for c in fig.cameras.values() if c.drift_ms is not None]
+    jitters = [c.jitter_ms for c in fig.cameras.values() if c.jitter_ms is not None]
+    if drifts:
+        detail += f", drift {max(drifts):.2f} ms over {fig.span_s:.1f} s"
+    if jitters:
+        detail += f", interval jitter {max(jitters):.2f} ms"
+    dropped = sum(c.dropped for c in fig.cameras.values())
+    if dropped:
+        detail += f", {dropped} frames dropped"
     fix = ("hardware sync: check the trigger cable; software sync: cameras free-run, so lower the USB "
            "load or raise source.v4l2.sync_tolerance_ms")
-    if med[worst] > tol_ms:
+    if fig.warnings:
+        detail += "; " + "; ".join(w.text for w in fig.warnings)
+    if any(w.kind == "skew" for w in fig.warnings):
         return Check("sync", FAIL, detail, fix, data)
-    if p95 > tol_ms:
+    if fig.warnings:
         return Check("sync", WARN, detail, fix, data)
     return Check("sync", PASS, detail, data=data)

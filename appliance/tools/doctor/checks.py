@@ -46,6 +46,8 @@ class Capture:
     skews: list[tuple[int, ...]] = field(default_factory=list)
     samples: list = field(default_factory=list)    # a few whole FrameSets, images included
     run: list = field(default_factory=list)        # the first RUN_SETS FrameSets, in order
+    timing: list = field(default_factory=list)     # every FrameSet read, its frames without images
+    counts: dict = field(default_factory=dict)     # the source's sync counters (V4L2Source.sync_counts)
     empty: int = 0                  # reads that gave no frame at all
     waited_s: float = 0.0
     error: str = ""
