@@ -21,6 +21,7 @@ Images: (H, W, 3) uint8 BGR; masks (H, W) bool.
 from __future__ import annotations
 
 import time
+import warnings
 
 import cv2
 import numpy as np
@@ -184,10 +185,13 @@ def captured_all(rig: Rig, images: list[np.ndarray], masks: list[np.ndarray] | N
 
 def _mean(rows: list[dict]) -> dict:
     keys = ["psnr_db", "ssim", "psnr_covered_db", "ssim_covered", "covered"]
-    out = {k: float(np.mean([r[k] for r in rows])) for k in keys}
-    if rows and "floor" in rows[0]:
-        out["floor_median_mm"] = float(np.median([r["floor"]["median_mm"] for r in rows]))
-        out["floor_covered"] = float(np.mean([r["floor"]["covered"] for r in rows]))
+    # a view the capture does not cover at all has no covered figures: the mean of the others
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)        # all NaN: NaN
+        out = {k: float(np.nanmean([r[k] for r in rows])) if rows else float("nan") for k in keys}
+        if rows and "floor" in rows[0]:
+            out["floor_median_mm"] = float(np.nanmedian([r["floor"]["median_mm"] for r in rows]))
+            out["floor_covered"] = float(np.mean([r["floor"]["covered"] for r in rows]))
     return out
 
 
