@@ -139,3 +139,62 @@ def test_five_views_at_full_size_in_under_30_s(gl_ctx):
     seen = rq.seen_by(rig.subset(keep), rig.cameras[held], truth[held].depth, [depths[i] for i in range(5) if i != held])
     assert rq.floor_error(rig.cameras[held], view.depth, truth[held], seen)["median_mm"] < 1.0
     renderer.release()
+
+
+def test_a_distorted_rig_is_undistorted_first(gl_ctx):
+    """Cameras with lens distortion (their images drawn through their lens): the capture works
+    on the undistorted images and its floor is as close to the truth as a pinhole rig's."""
+    from appliance.geometry.rig import Camera, Rig
+    from appliance.render.lens import LensWarp
+
+    pin = sim_rig(["left"], 320, 240)
+    rig = Rig(Camera(c.name, c.size, c.K, (-0.12, 0.03, 0.0, 0.0, 0.0), c.R, c.t) for c in pin.cameras)
+    images = []
+    for cam in rig.cameras:
+        lens = LensWarp(cam)
+        r = Renderer(*lens.canvas.size, ctx=gl_ctx)
+        view = r.render(Scene((), ()), lens.canvas)
+        images.append(lens.apply(view.image, view.ids)[0])
+        r.release()
+    corner = np.array([[4.0, 4.0]])
+    assert np.linalg.norm(rig.cameras[0].undistort(corner) - corner) > 8     # the lens moves the corners
+    cap = reconstruct_background(rig, images, None, Background())
+    renderer = Renderer(320, 240, ctx=gl_ctx, background=cap.mesh)
+    truth = rq.true_views(pin, Renderer(320, 240, ctx=gl_ctx))
+    depths = [t.depth for t in truth]
+    for v, cam in enumerate(cap.cameras):
+        assert not cam.dist.any()
+        view = renderer.render(Scene((), ()), cam, depth=True)
+        f = rq.floor_error(cam, view.depth, truth[v], rq.seen_by(pin, cam, truth[v].depth, depths))
+        assert f["median_mm"] < 1.0 and f["covered"] > 0.7
+    renderer.release()
+
+
+@pytest.mark.slow
+def test_capture_end_to_end_from_the_fake_array(tmp_path, monkeypatch):
+    """`appliance background capture` on the fake array, the tools masked by the oracle: the
+    GLB is written and its floor lies within 1 mm of the truth."""
+    from appliance.cli import main
+    from appliance.config import load_config
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    cfg_path = tmp_path / "box.toml"
+    cfg_path.write_text(
+        '[source]\ntype = "fake"\n[source.fake]\nfps = 30.0\nclip_frames = 24\n'
+        '[sim]\narrays = ["left"]\nwidth = 320\nheight = 240\n'
+        '[detector]\ntype = "oracle"\n'
+        '[background]\nframes = 3\nspacing_s = 0.2\n'
+        '[render]\nbackground = "bg.glb"\n')
+    assert main(["background", "capture", "-c", str(cfg_path), "--quiet"]) == 0
+    cfg = load_config(cfg_path)
+    mesh = load_background(cfg.render.background, cfg.resolve)
+    assert len(mesh.faces) > 5000 and (tmp_path / "bg.glb").exists()
+    rig = sim_rig(["left"], 320, 240)
+    from appliance.render.gl import shared_context
+
+    renderer = Renderer(320, 240, ctx=shared_context(), background=mesh)
+    truth = rq.true_views(rig, Renderer(320, 240, ctx=shared_context()))
+    cam = rig.cameras[2]
+    view = renderer.render(Scene((), ()), cam, depth=True)
+    f = rq.floor_error(cam, view.depth, truth[2], rq.seen_by(rig, cam, truth[2].depth, [t.depth for t in truth]))
+    assert f["median_mm"] < 1.0 and f["covered"] > 0.6
