@@ -336,7 +336,11 @@ class CameraSync:
     interval_ms / jitter_ms: median and standard deviation of the time from one of its frames
       to the next, per frame of its own sequence (a drop does not count as a long interval).
     dropped: frames of its own sequence that reached no frame set (the camera or driver
-      dropped them, or they fell out of their set), since the meter started.
+      dropped them, or the synchroniser took them out), since the meter started.
+    split: within the window, sets it was missing from though its sequence has no gap there:
+      its frame came, but in a set apart from the others' (software sync: further than the
+      tolerance from them). Counted for sets at least half the views made, so that the one
+      set apart, not the others, is named.
     """
 
     frames: int
@@ -346,6 +350,7 @@ class CameraSync:
     interval_ms: float | None
     jitter_ms: float | None
     dropped: int
+    split: int = 0
 
 
 @dataclass(frozen=True)
@@ -425,6 +430,9 @@ class SyncMeter:
         self._last: dict[str, tuple[int, int]] = {}                         # camera: (sequence, ns)
         self._dropped = {c: 0 for c in self.cameras}
         self._frames = {c: 0 for c in self.cameras}
+        # since its last frame: sets it missed, and of those the ones at least half the views made
+        self._absent = {c: [0, 0] for c in self.cameras}
+        self._split = {c: deque(maxlen=window) for c in self.cameras}      # (capture_ns, n)
         self._t = deque(maxlen=window)                                      # set capture_ns
         self._marks: dict[tuple[str, str], tuple[int, int | None]] = {}    # a count last grew at
 
@@ -439,8 +447,13 @@ class SyncMeter:
         self._t.append(frameset.capture_ns)
         skews = frameset.skew_ns or (0,) * len(frameset.frames)
         for cam, f, skew in zip(frameset.cameras, frameset.frames, skews):
-            if f is None or cam not in self._skew:
+            if cam not in self._skew:
                 continue
+            if f is None:
+                self._absent[cam][0] += 1
+                self._absent[cam][1] += 2 * present >= len(frameset.frames)
+                continue
+            (absent, absent_from_main), self._absent[cam] = self._absent[cam], [0, 0]
             self._frames[cam] += 1
             if present >= 2:
                 self._skew[cam].append((frameset.capture_ns, int(skew)))
@@ -453,6 +466,11 @@ class SyncMeter:
                 continue        # numbered afresh (a reopened camera), or a clock step: no drop
             self._dropped[cam] += step - 1
             self._interval[cam].append((f.capture_ns - last[1]) / step)
+            # Missing from more sets than it dropped frames: it came in a set apart. Counted only
+            # for sets the others made (a set split in two lacks every view on one side).
+            split = min(absent - (step - 1), absent_from_main)
+            if split > 0:
+                self._split[cam].append((frameset.capture_ns, split))
 
     def figures(self, counts: Mapping[str, Mapping[str, int]] | None = None) -> SyncFigures:
         """The figures now. counts: the source's own counters per camera since start (e.g. the
@@ -472,10 +490,15 @@ class SyncMeter:
                 third = len(s) // 3
                 if third >= 3:
                     drift = float(np.median(s[-third:]) - np.median(s[:third]))
+            split = sum(n for t, n in self._split[c] if self._t and t >= self._t[0])
             cams[c] = CameraSync(self._frames[c], med, p95, drift,
                                  float(np.median(iv)) / 1e6 if len(iv) else None,
                                  float(np.std(iv)) / 1e6 if len(iv) >= 2 else None,
-                                 self._dropped[c])
+                                 self._dropped[c], split)
+            if split >= max(2, 0.01 * len(self._t)):
+                warnings.append(SyncWarning(c, "split", f"{c}: {split} frames in {self.span_s():.0f} s came "
+                                                        f"apart from their set, over the {tol_ms:.1f} ms "
+                                                        f"tolerance"))
             if med is not None and abs(med) > tol_ms:
                 warnings.append(SyncWarning(c, "skew", f"{c} skew {med:+.2f} ms is over the "
                                                        f"{tol_ms:.1f} ms tolerance"))

@@ -280,6 +280,23 @@ def test_sync_meter_warns_of_a_counter_only_while_it_grows():
     assert meter.figures({"a": {"slips": 1}}).warnings == ()                           # it left the window
 
 
+def test_sync_meter_tells_a_view_out_of_its_set_from_a_dropped_one():
+    from drivers.sync import SyncMeter
+
+    cams = ("a", "b", "c")
+    meter = SyncMeter(cams, tolerance_ns=4 * MS, window=100)
+    sync = SoftwareSync(cams, tolerance_ns=4 * MS)
+    # c 6 ms late on frames 10-12 (split off into sets of their own); frames 20, 21 of b lost.
+    frames = [frame(c, 1_000 * MS + k * PERIOD + (6 * MS if c == "c" and k in (10, 11, 12) else 0), k)
+              for k in range(60) for c in cams if not (c == "b" and k in (20, 21))]
+    for fs in sync.push_many(frames) + sync.flush():
+        meter.update(fs)
+    fig = meter.figures()
+    assert (fig.cameras["c"].split, fig.cameras["c"].dropped) == (3, 0)
+    assert (fig.cameras["b"].split, fig.cameras["b"].dropped) == (0, 2)
+    assert [(w.camera, w.kind) for w in fig.warnings] == [("c", "split")]
+
+
 def test_caliscope_sync_figures(caliscope_dir):
     """The real recording's frame sets: per-camera skew and interval as the live stats show them."""
     from drivers.replay import load_recording
@@ -302,3 +319,7 @@ def test_caliscope_sync_figures(caliscope_dir):
     # The same sets against a 1 ms tolerance: what the journal and STATUS= would say.
     tight = sync_figures(sets, rec.cameras, 1 * MS)
     assert {(w.camera, w.kind) for w in tight.warnings} == {(c, "skew_p95") for c in rec.cameras}
+    # Grouped at that tolerance instead, views fall out of their sets: said as such.
+    strict = SoftwareSync(rec.cameras, tolerance_ns=5 * MS)
+    split = sync_figures(strict.push_many(frames) + strict.flush(), rec.cameras, 5 * MS)
+    assert {w.kind for w in split.warnings} == {"split"} and sum(v.split for v in split.cameras.values()) > 10

@@ -168,10 +168,11 @@ class LoopStats:
 
 
 def sync_text(sync: dict | None) -> str:
-    """`` | skew 0.42 ms (cam3)``, and `` SYNC: <first warning> (+N)`` while one is over the tolerance."""
+    """`` | skew med/p95 0.42/1.10 ms (cam3)``, and `` SYNC: <first warning> (+N)`` while one is
+    over the tolerance."""
     if not sync or sync.get("skew_ms") is None:
         return ""
-    out = f" | skew {abs(sync['skew_ms']):.2f} ms ({sync['worst']})"
+    out = f" | skew med/p95 {abs(sync['skew_ms']):.2f}/{sync['skew_p95_ms']:.2f} ms ({sync['worst']})"
     warns = sync.get("warnings") or []
     if warns:
         out += f" SYNC: {warns[0]['text']}" + (f" (+{len(warns) - 1})" if len(warns) > 1 else "")

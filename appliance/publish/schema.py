@@ -73,8 +73,9 @@ class StageStats(_Msg):
 class CameraSyncStats(_Msg):
     """One camera's sync over the last frame sets (drivers.sync.CameraSync; ms, None: not
     measurable): median and p95 of its offset from its set's reference time, how far that
-    moved across the window, its frame interval's median and standard deviation, and the
-    frames of its own sequence that reached no frame set since start."""
+    moved across the window, its frame interval's median and standard deviation, the frames
+    of its own sequence that reached no frame set since start, and the sets of the window it
+    was missing from though its frame came (in a set apart: out of sync)."""
 
     frames: int
     skew_ms: float | None
@@ -83,11 +84,12 @@ class CameraSyncStats(_Msg):
     interval_ms: float | None
     jitter_ms: float | None
     dropped: int
+    split: int = 0                           # sets it missed in the window though it delivered
 
 
 class SyncWarningMsg(_Msg):
     camera: str
-    kind: str        # skew, skew_p95, drift, out_of_tolerance, slips
+    kind: str        # skew, skew_p95, drift, split, out_of_tolerance, slips
     text: str
 
 
