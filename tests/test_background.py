@@ -198,3 +198,28 @@ def test_capture_end_to_end_from_the_fake_array(tmp_path, monkeypatch):
     view = renderer.render(Scene((), ()), cam, depth=True)
     f = rq.floor_error(cam, view.depth, truth[2], rq.seen_by(rig, cam, truth[2].depth, [t.depth for t in truth]))
     assert f["median_mm"] < 1.0 and f["covered"] > 0.6
+
+
+def test_frame_sets_are_taken_apart_and_in_the_rig_s_order():
+    """take_framesets keeps frame sets spacing_s apart by capture time and puts the views in
+    the calibration's order, whatever the source's; a camera the source lacks is an error."""
+    from drivers.source import Frame, FrameSet
+
+    from appliance.reconstruct.background.views import take_framesets
+
+    class Source:
+        def __init__(self):
+            self.n = 0
+
+        def read(self, timeout_s=1.0):
+            self.n += 1
+            ims = [np.full((8, 8, 3), 10 * self.n + k, np.uint8) for k in range(2)]
+            t = self.n * 100_000_000                                  # 10 frame sets a second
+            return FrameSet(self.n, t, ("b", "a"), tuple(Frame(c, im, t, self.n) for c, im in zip("ba", ims)))
+
+    images, masks = take_framesets(Source(), None, 3, 0.25, 0, cameras=["a", "b"])
+    assert [int(ims[0][0, 0, 0]) for ims in images] == [11, 41, 71]   # frame sets 1, 4, 7; view "a" first
+    assert [int(ims[1][0, 0, 0]) for ims in images] == [10, 40, 70]
+    assert all(m.all() for ms in masks for m in ms)
+    with pytest.raises(ValueError, match="'c'"):
+        take_framesets(Source(), None, 1, 0.0, 0, cameras=["a", "c"])

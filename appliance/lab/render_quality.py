@@ -226,7 +226,8 @@ def evaluate(cfg, from_source: bool = False, ctx=None, progress=None) -> tuple[d
         source.open()
         try:
             b = cfg.background
-            frames, masks = take_framesets(source, detect, b.frames, b.spacing_s, b.tool_margin_px, progress=progress)
+            frames, masks = take_framesets(source, detect, b.frames, b.spacing_s, b.tool_margin_px, progress=progress,
+                                           cameras=rig.names)
         finally:
             source.close()
         images, masks = clean_views(frames, masks)

@@ -44,14 +44,13 @@ def take_views(cfg: ApplianceConfig, detect_tools: bool = True,
     source.open()
     try:
         images, masks = take_framesets(source, detect, b.frames, b.spacing_s, b.tool_margin_px,
-                                       progress=progress)
+                                       progress=progress, cameras=rig.names)
+    except ValueError as exc:
+        raise ConfigError(f"background: {exc}; calibrate the cameras the source names") from None
     finally:
         source.close()
     if not images:
         raise ConfigError(f"source.type = {cfg.source.type!r} gave no frame sets for the background")
-    names = getattr(clip, "cameras", None) or rig.names
-    if list(names) != rig.names:
-        raise ConfigError(f"the source's cameras {list(names)} are not the calibration's {rig.names}")
     ims, ms = clean_views(images, masks)
     return rig, ims, ms
 

@@ -64,10 +64,12 @@ def clean_views(images: list[list[np.ndarray | None]], masks: list[list[np.ndarr
 
 
 def take_framesets(source, detect, frames: int, spacing_s: float, margin_px: int,
-                   timeout_s: float = 30.0, progress: Callable[[str], None] | None = None):
+                   timeout_s: float = 30.0, progress: Callable[[str], None] | None = None,
+                   cameras: list[str] | None = None):
     """``frames`` frame sets from an open ``source`` (drivers' CameraSource), at least ``spacing_s``
     apart by their capture times, each view's tools masked with ``detect`` (a DetectStage; None:
-    the tools are out of the box). Returns (N x V images, N x V masks)."""
+    the tools are out of the box). Returns (N x V images, N x V masks), the views in the order
+    of ``cameras`` (the rig's names; default the source's order)."""
     images, masks = [], []
     last_ns = None
     end = time.monotonic() + timeout_s
@@ -84,9 +86,16 @@ def take_framesets(source, detect, frames: int, spacing_s: float, margin_px: int
         last_ns = fs.capture_ns
         ims = fs.images()
         dets = detect.detect_frameset(fs) if detect is not None else [[] for _ in ims]
+        ms = [None if im is None else ~tool_mask(d, im.shape[:2], margin_px) for im, d in zip(ims, dets)]
+        if cameras is not None:
+            missing = [c for c in cameras if c not in fs.cameras]
+            if missing:
+                raise ValueError(f"the source has no camera {missing} of the calibration's {list(cameras)} "
+                                 f"(it has {list(fs.cameras)})")
+            order = [fs.cameras.index(c) for c in cameras]
+            ims, ms = [ims[i] for i in order], [ms[i] for i in order]
         images.append(ims)
-        masks.append([None if im is None else ~tool_mask(d, im.shape[:2], margin_px)
-                      for im, d in zip(ims, dets)])
+        masks.append(ms)
         if progress:
             tools = sum(1 for d in dets for x in d if x.cls == GRASPER)
             progress(f"background: frame set {len(images)}/{frames} (seq {fs.sequence}, {tools} tool views masked)")
