@@ -35,7 +35,7 @@ log = logging.getLogger(__name__)
 
 FOURCCS = ("MJPG", "YUYV")
 BACKENDS = ("ioctl", "opencv")
-MAX_TIMESTAMP_AGE_NS = 5_000_000_000    # older than this, a buffer time is on some other clock
+MAX_TIMESTAMP_AGE_NS = vio.MAX_TIMESTAMP_AGE_NS
 
 
 def buffer_time_to_monotonic_ns(pos_msec: float, mono_now_ns: int, real_now_ns: int,
@@ -53,12 +53,7 @@ def buffer_time_to_monotonic_ns(pos_msec: float, mono_now_ns: int, real_now_ns: 
         return None
     # The kernel's timeval has microseconds; rounding there undoes the double's error
     # (a wall-clock time in ms is ~1.7e12, whose last bits are below 1 us).
-    t_ns = round(pos_msec * 1000) * 1000
-    if 0 <= mono_now_ns - t_ns <= max_age_ns:
-        return t_ns
-    if 0 <= real_now_ns - t_ns <= max_age_ns:
-        return t_ns - (real_now_ns - mono_now_ns)
-    return None
+    return vio.to_monotonic_ns(round(pos_msec * 1000) * 1000, mono_now_ns, real_now_ns, max_age_ns)
 
 
 class Backoff:
