@@ -46,9 +46,9 @@ class Score(Strict):
     rest_mm: float = Field(2.0, gt=0, le=20, description=(
         "a bean that stays within this of one place for rest_s is at rest"))
     rest_s: float = Field(0.2, gt=0, le=5, description="how long a bean must stay put to be at rest, s")
-    rest_max_z_mm: float = Field(30.0, gt=0, le=300, description=(
-        "a bean higher than this above z = 0 is not lying anywhere (still falling, or the "
-        "tracker holding a lost bean's last position in the air)"))
+    rest_max_z_mm: float = Field(15.0, gt=0, le=300, description=(
+        "a bean higher than this above z = 0 is not lying anywhere: still falling, held, or a "
+        "misplaced detection (a bean lies at 2.5 mm on the floor, 3.5 mm in a cup)"))
     settle_s: float = Field(1.0, gt=0, le=10, description=(
         "a bean let go and not seen at rest within this is decided by where it was let go: "
         "over a cup, placed (hidden by the cup's wall); elsewhere, dropped out of view, s"))
@@ -68,6 +68,9 @@ class Score(Strict):
     max_speed_mm_s: float = Field(1000.0, gt=0, description=(
         "a tip that moved faster than this from one frame set to the next jumped (two tools' "
         "tracks crossed, or a phantom): the path is cut there, not joined"))
+    min_tool_s: float = Field(1.0, ge=0, le=60, description=(
+        "a tool seen for less than this in all, with no task event, is left out of the score "
+        "(a track the tracker started and dropped, two tools crossing), s"))
     publish_interval_s: float = Field(1.0, gt=0, le=60, description=(
         "how often the running score goes out on <p>/<box>/session while a session runs, s"))
     max_duration_s: float = Field(1800.0, gt=0, description=(

@@ -34,6 +34,7 @@ import numpy as np
 from appliance.config.score import Score
 from appliance.publish.schema import SessionEvent
 
+CLOSED_BEFORE_S = 0.5    # a bean found between closed jaws was gripped when they closed, at most this before
 GRIP_LOST_S = 1.5        # a gripped bean out of sight this long, the jaws not gone with it, ends the grip
 
 
@@ -79,6 +80,7 @@ class _Hand:
     bean_mm: np.ndarray | None = None   # where it was then
     from_cup: int | None = None
     still_s: float = 0.0                # holding: when the tips were last closed on it
+    away_s: float | None = None         # holding: since when the bean has been seen away from the jaws
 
 
 @dataclass
@@ -206,7 +208,10 @@ class BeanTask:
             if hand.closed_s <= self.first_s or any(p.tool == name for p in again):
                 return []                           # in the jaws before the session started, or again
             if hand.lay_mm[2] <= c.rest_max_z_mm:   # gripped where it lay
-                return [self._event("picked_up", hand.since_s, name, hand.bean, hand.lay_mm, cup=hand.from_cup)]
+                # when the jaws closed on it: a bean seen late between them (a detector that looks
+                # at beans only now and then) was gripped when they closed, up to CLOSED_BEFORE_S before
+                t = max(hand.closed_s, hand.since_s - CLOSED_BEFORE_S)
+                return [self._event("picked_up", t, name, hand.bean, hand.lay_mm, cup=hand.from_cup)]
             # first seen in the jaws in the air (hidden when they closed): when they closed
             return [self._event("picked_up", hand.closed_s, name, hand.bean, hand.closed_tip_mm)]
         # holding (closed here: within open_gap_mm, the hysteresis)
@@ -216,16 +221,20 @@ class BeanTask:
             near = None                             # a bean lying where the jaws pass is not the one held
         if near is not None:
             hand.bean, hand.seen_s, hand.bean_mm = near.track_id, t_s, near.position_mm.copy()
-        slipped = any(b.track_id == hand.bean and tool.reach_mm(b.position_mm) >= c.release_mm
-                      for b in fresh)
+        # slipped: the held bean seen away from the jaws, and none between them, for rest_s (one
+        # frame set's misplaced bean, or a track that jumped to another bean, is not a slip)
+        away = near is None and any(b.track_id == hand.bean and tool.reach_mm(b.position_mm) >= c.release_mm
+                                    for b in fresh)
+        hand.away_s = (hand.away_s if hand.away_s is not None else t_s) if away else None
+        slipped = hand.away_s is not None and t_s - hand.away_s >= c.rest_s
         if not closed or slipped:
             at = hand.bean_mm if hand.bean_mm is not None and t_s - hand.seen_s <= c.rest_s else tip
-            lying = {b.track_id for b in fresh if b.track_id != hand.bean
+            lying = {b.track_id for b in fresh if b.track_id != hand.bean and self._at_rest(b, t_s)
                      and np.linalg.norm((b.position_mm - at)[:2]) <= c.fall_radius_mm}
             # opened: it went when the tips passed grip_gap_mm, not open_gap_mm (the hysteresis)
-            went_s = t_s if slipped else hand.still_s
+            went_s = hand.away_s if slipped else hand.still_s
             self.pending.append(_Pending(name, hand.bean, went_s, np.array(at, float), lying))
-            hand.state = "free"
+            hand.state, hand.away_s = "free", None
         return []
 
     def _settle(self, t_s: float, tools: dict[str, ToolSeen], fresh: list[BeanSeen]) -> list[SessionEvent]:

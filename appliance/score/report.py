@@ -63,7 +63,7 @@ def write_summary(folder: Path, msg: SessionMessage, session, cfg: Score) -> Pat
             for ti, p in zip(t, tip):
                 w.writerow([f"{ti:.3f}", name, *(("", "", "") if not np.isfinite(p).all()
                                                  else (f"{v:.2f}" for v in p))])
-    img = draw_paths(msg, session.segments(), cfg)
+    img = draw_paths(msg, session.segments([t.tool for t in msg.tools]), cfg)
     if not cv2.imwrite(str(folder / "paths.png"), img, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
         raise OSError(f"{folder / 'paths.png'}: could not be written")
     return folder
@@ -176,23 +176,28 @@ def draw_paths(msg: SessionMessage, segs: dict, cfg: Score) -> np.ndarray:
     """(H, W, 3) BGR: the tip paths from above (x, y) and from the side (x, z), a legend and the score."""
     top = _panel("from above", (0, 1), segs, msg, cfg)
     side = _panel("from the side", (0, 2), segs, msg, cfg)
-    head = np.full((70, 2 * PANEL[0], 3), 255, np.uint8)
+    head = np.full((92, 2 * PANEL[0], 3), 255, np.uint8)
+    font, small = cv2.FONT_HERSHEY_SIMPLEX, 0.45
     text = (f"{msg.trainee or 'trainee'} - {msg.task} - {msg.started_utc} - {msg.elapsed_s:.1f} s: "
             f"{msg.beans_placed} placed, {msg.drops} dropped ({msg.drops_out_of_view} out of view)")
-    cv2.putText(head, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(head, text, (10, 22), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     x = 10
-    for k, t in enumerate(msg.tools):
-        col = COLOURS[k % len(COLOURS)]
+    for k, t in enumerate(msg.tools):                  # the tools, one colour each
         label = f"{t.tool}: path {t.path_length_mm / 10:.1f} cm, idle {t.idle_time_s:.1f} s"
-        cv2.line(head, (x, 48), (x + 24, 48), col, 2)
-        cv2.putText(head, label, (x + 30, 52), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-        x += 40 + 8 * len(label)
-    cv2.circle(head, (x + 6, 48), 5, PLACED, -1)
-    cv2.putText(head, "placed", (x + 16, 52), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.drawMarker(head, (x + 86, 48), DROPPED, cv2.MARKER_TILTED_CROSS, 12, 2)
-    cv2.putText(head, "dropped", (x + 96, 52), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.circle(head, (x + 176, 48), 3, PICKED, 1)
-    cv2.putText(head, "picked up", (x + 184, 52), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.line(head, (x, 44), (x + 24, 44), COLOURS[k % len(COLOURS)], 2)
+        cv2.putText(head, label, (x + 30, 48), font, small, (0, 0, 0), 1, cv2.LINE_AA)
+        x += 60 + cv2.getTextSize(label, font, small, 1)[0][0]
+    x = 10                                             # the markers
+    for kind, label in (("placed", "placed (ring: hidden in the cup, where let go)"),
+                        ("dropped", "dropped"), ("picked", "picked up (where it lay)")):
+        if kind == "placed":
+            cv2.circle(head, (x + 6, 70), 5, PLACED, -1, cv2.LINE_AA)
+        elif kind == "dropped":
+            cv2.drawMarker(head, (x + 6, 70), DROPPED, cv2.MARKER_TILTED_CROSS, 12, 2, cv2.LINE_AA)
+        else:
+            cv2.circle(head, (x + 6, 70), 3, PICKED, 1, cv2.LINE_AA)
+        cv2.putText(head, label, (x + 16, 74), font, small, (0, 0, 0), 1, cv2.LINE_AA)
+        x += 40 + cv2.getTextSize(label, font, small, 1)[0][0]
     return np.vstack([head, np.hstack([top, side])])
 
 

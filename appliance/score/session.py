@@ -35,6 +35,9 @@ from appliance.skeleton import JAW_A, JAW_B, WRIST
 log = logging.getLogger(__name__)
 
 PORT_MATCH_MM = 1.0
+REACQUIRE_S = 2.0         # a new track without a port may be a tool lost this recently
+REACQUIRE_MM = 20.0       # ... and this near where it was lost,
+REACQUIRE_MM_S = 300.0    # ... plus what a hand moves in the time (a carry is 100-200 mm/s)
 
 
 def _r(x, nd: int = 3):
@@ -55,6 +58,7 @@ class Session:
         self.t: list[float] = []                               # session time of each frame set
         self.seen: dict[str, dict[int, tuple[np.ndarray, np.ndarray]]] = {}   # tool -> frame -> (tip, axis)
         self._port_of_track: dict[int, int] = {}
+        self._last: dict[str, tuple[float, np.ndarray]] = {}      # tool -> (s, tip) last seen
         self.elapsed_s = 0.0
 
     # -- feeding ---------------------------------------------------------------------------
@@ -67,17 +71,36 @@ class Session:
             if d.min() <= PORT_MATCH_MM:
                 k = int(np.argmin(d))
                 if track_id not in self._port_of_track:
-                    # the frames before its port was fixed (a tool coming in) are that port's too
-                    early = self.seen.pop(f"track{track_id}", {})
-                    into = self.seen.setdefault(f"port{k}", {})
-                    for i, sample in early.items():
-                        into.setdefault(i, sample)
-                    hand = self.task_events.hands.pop(f"track{track_id}", None)
-                    if hand is not None:
-                        self.task_events.hands.setdefault(f"port{k}", hand)
+                    self._merge(track_id, k)
                 self._port_of_track[track_id] = k
         k = self._port_of_track.get(track_id)
         return f"port{k}" if k is not None else f"track{track_id}"
+
+    def _merge(self, track_id: int, k: int) -> None:
+        """The frames before a track's port was known (a tool coming in) are that port's too."""
+        early = self.seen.pop(f"track{track_id}", {})
+        into = self.seen.setdefault(f"port{k}", {})
+        for i, sample in early.items():
+            into.setdefault(i, sample)
+        hand = self.task_events.hands.pop(f"track{track_id}", None)
+        if hand is not None:
+            self.task_events.hands.setdefault(f"port{k}", hand)
+
+    def _reacquire(self, tip: np.ndarray, s: float, taken: set[str]) -> int | None:
+        """The port of a tool lost within REACQUIRE_S while holding a bean that a new track
+        without a port can be (its tip no further than a hand moves in the time): after a
+        dropout the tracker starts a new track, and it may be a while before its port is
+        measured; the bean it carries must not be picked up a second time."""
+        best, dist = None, np.inf
+        for name, (last_s, last_tip) in self._last.items():
+            hand = self.task_events.hands.get(name)
+            if (not name.startswith("port") or name in taken or not 0 < s - last_s <= REACQUIRE_S
+                    or hand is None or hand.state != "holding"):
+                continue
+            d = float(np.linalg.norm(tip - last_tip))
+            if d <= REACQUIRE_MM + REACQUIRE_MM_S * (s - last_s) and d < dist:
+                best, dist = int(name[4:]), d
+        return best
 
     def update(self, rec: Reconstruction, t_s: float) -> list[SessionEvent]:
         """Take one tracked frame set at time t_s (the clock the session started on, s)."""
@@ -85,17 +108,29 @@ class Session:
         i = len(self.t)
         self.t.append(s)
         self.elapsed_s = s
-        tools: dict[str, ToolSeen] = {}
+        now = []
         for tool in rec.tools:
             jaws = tool.keypoints_mm[[JAW_A, JAW_B]]
             if tool.held or not np.isfinite(jaws).all():
                 continue
-            name = self.tool_name(tool.port_mm, tool.track_id)
+            now.append([self.tool_name(tool.port_mm, tool.track_id), tool, jaws.mean(axis=0)])
+        taken = {name for name, _, _ in now if name.startswith("port")}
+        for row in now:
+            if row[0].startswith("track") and row[1].track_id not in self._port_of_track:
+                k = self._reacquire(row[2], s, taken)
+                if k is not None:
+                    self._merge(row[1].track_id, k)
+                    self._port_of_track[row[1].track_id] = k
+                    row[0] = f"port{k}"
+                    taken.add(row[0])
+        tools: dict[str, ToolSeen] = {}
+        for name, tool, tip in now:
             if name in tools:                   # a second tool through the same port: its track
                 name = f"track{tool.track_id}"
-            tip = jaws.mean(axis=0)
+            jaws = tool.keypoints_mm[[JAW_A, JAW_B]]
             tools[name] = ToolSeen(tip, tool.keypoints_mm[WRIST], float(np.linalg.norm(jaws[0] - jaws[1])))
             self.seen.setdefault(name, {})[i] = (tip, np.asarray(tool.shaft_dir, float))
+            self._last[name] = (s, tip)
         beans = [BeanSeen(b.track_id, np.asarray(b.position_mm, float), b.held)
                  for b in rec.beans]
         new = self.task_events.update(s, tools, beans)
@@ -117,11 +152,11 @@ class Session:
             tip[i], axis[i] = p, u
         return t, tip, axis
 
-    def segments(self) -> dict[str, list[motion.Segment]]:
-        """Each tool's gap-free, low-passed segments (motion.py)."""
+    def segments(self, names=None) -> dict[str, list[motion.Segment]]:
+        """Each tool's (or those named) gap-free, low-passed segments (motion.py)."""
         dt = motion.frame_interval(np.asarray(self.t, float))
         out = {}
-        for name in sorted(self.seen):
+        for name in sorted(self.seen if names is None else names):
             t, tip, axis = self.path(name)
             out[name] = motion.segments(t, tip, axis, self.cfg.max_gap_s, self.cfg.lowpass_hz, dt,
                                         self.cfg.max_speed_mm_s)
@@ -183,6 +218,11 @@ class Session:
         dt = motion.frame_interval(np.asarray(self.t, float))
         segs = self.segments()
         tools = [self.tool_metrics(n, s, dt) for n, s in segs.items()]
+        acting = {e.tool for e in self.events}
+        short = [m for m in tools if m.time_in_view_s < self.cfg.min_tool_s and m.tool not in acting]
+        tools = [m for m in tools if m not in short]
+        note = (f"{len(short)} short tracks left out ({sum(m.time_in_view_s for m in short):.1f} s in view "
+                f"in all; score.min_tool_s)" if short else "")
         bim = None
         if len(tools) >= 2:           # the two tools that moved most (a phantom track moves little)
             a, b = sorted(m.tool for m in sorted(tools, key=lambda m: -m.path_length_mm)[:2])
@@ -202,7 +242,7 @@ class Session:
             beans_placed=len(placed) - out_of_cups, placements=len(placed), drops=len(drops),
             drops_out_of_view=sum(1 for e in drops if not e.seen),
             last_placement_s=placed[-1].t_s if placed else None, events=events, tools=tools,
-            bimanual=bim, lowpass_hz=self.cfg.lowpass_hz, summary_dir=summary_dir)
+            bimanual=bim, lowpass_hz=self.cfg.lowpass_hz, summary_dir=summary_dir, note=note)
 
 
 def session_id(trainee: str, task: str, when: datetime.datetime) -> str:
