@@ -126,6 +126,23 @@ class Reconstruct(Strict):
     birth_views: int = Field(3, ge=0, description=(
         "a tool no track claims is published only with its wrist in this many views (two rays "
         "always nearly meet, so two cannot be checked); a track goes on with two; 0: no rule"))
+    bean_birth_views: int = Field(3, ge=0, description=(
+        "a bean no track claims is published only when this many views see it, for the same "
+        "reason: a false match of two views lands anywhere along their rays (metres away on a "
+        "real recording); a track goes on with two; 0: no rule"))
+    confirm_sets: int = Field(3, ge=1, le=30, description=(
+        "a new tool or bean is published once it has been reconstructed in this many frame sets "
+        "in a row, each from birth_views (bean_birth_views) views: false detections of three views "
+        "meet by chance now and then, not frame after frame (a ChArUco board's recording: twice in "
+        "a row at most); 3 costs a new tool 67 ms at 30 fps; 1: at once"))
+    working_volume_mm: list[tuple[float, float, float]] = Field([], description=(
+        "two opposite corners [[x, y, z], [x, y, z]] of the box's working volume, mm, rig frame: "
+        "a tool or bean with a point outside it is not published; empty: the box around the "
+        "cameras, the ports and the rig frame's origin, widened by working_margin_mm"))
+    working_margin_mm: float = Field(150.0, gt=0, le=5000, description=(
+        "with working_volume_mm empty: how far the working volume reaches past the cameras, the "
+        "ports and the origin, mm; 150 holds the simulated box (300 x 240 x 160 mm) around one "
+        "array and its ports, and a trainer's floor a board's width past its origin"))
     ports: list[tuple[float, float, float]] = Field([], description=(
         "the box's trocar ports [x, y, z], mm, rig frame: the shaft runs from the tool's port to "
         "its wrist, a ~170 mm baseline against eq. 1-2's 30 mm; empty: eq. 1-2 alone"))
@@ -137,6 +154,14 @@ class Reconstruct(Strict):
         "symmetric jaw pair about the shaft (reconstruct/jaws.py); 0: each tip triangulated alone"))
     max_opening_deg: float = Field(90.0, gt=0, le=180, description=(
         "the widest jaw opening the jaw fit searches, deg; 90 is well beyond the simulated grasper's 48"))
+
+    @field_validator("working_volume_mm")
+    @classmethod
+    def _two_corners(cls, v: list) -> list:
+        if v and (len(v) != 2 or any(a == b for a, b in zip(*v))):
+            raise ValueError(f"needs two opposite corners [[x, y, z], [x, y, z]] that differ in x, y "
+                             f"and z (mm), or [] for the box around the cameras and ports; got {v}")
+        return v
 
 
 class Viewpoint(Strict):

@@ -44,7 +44,11 @@ def build_source(cfg: ApplianceConfig, clip: Clip | None = None, realtime: bool 
         if not cfg.source.replay.path:
             raise ConfigError("source.replay.path: empty; set it to a folder written by `appliance record`")
         r = cfg.source.replay
-        return ReplaySource(cfg.resolve(r.path), realtime=r.realtime and realtime, loop=r.loop), None
+        # Replayed in real time, the recorded capture times (another boot's monotonic clock) are
+        # moved onto this clock, so latency and acquire time read true; as fast as it decodes
+        # (dataset mine), they stay the recording's.
+        live = r.realtime and realtime
+        return ReplaySource(cfg.resolve(r.path), realtime=live, loop=r.loop, rebase=live), None
     if kind == "v4l2":
         return build_v4l2(cfg, strict), None
     raise ConfigError(f"source.type: {kind!r} not supported")

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from appliance.reconstruct.jaws import fit_jaws, start
+from appliance.reconstruct.plausible import WorkingVolume, working_volume
 from appliance.geometry.rig import Rig
 from appliance.geometry.triangulate import dlt, orient_shaft, project, shaft_direction, triangulate_robust
 from appliance.skeleton import BEAN, GRASPER, JAW_A, JAW_B, SHAFT, WRIST
@@ -97,8 +98,10 @@ class Reconstructor:
     def __init__(self, rig: Rig, reject_threshold_px: float = 8.0, min_views: int = 2,
                  association_threshold_px: float = 15.0, kpt_conf_threshold: float = 0.3,
                  ports=(), port_max_deg: float = 30.0, jaw_length_mm: float = 0.0,
-                 max_opening_deg: float = 90.0):
+                 max_opening_deg: float = 90.0, volume: WorkingVolume | None = None):
         self.rig = rig
+        self.volume = volume                    # nothing outside it is reconstructed (plausible.py)
+        self.implausible = 0                    # tools and beans left out for lying outside it
         self.jaw_length_mm = jaw_length_mm      # > 0: fit the jaw model (jaws.py), else DLT per tip
         self.max_opening_deg = max_opening_deg
         self.ports = np.asarray(ports, float).reshape(-1, 3)
@@ -118,7 +121,7 @@ class Reconstructor:
         r = cfg.reconstruct
         return cls(rig, r.reject_threshold_px, r.min_views, r.association_threshold_px,
                    cfg.detector.kpt_conf_threshold, r.ports, r.port_max_deg, r.jaw_length_mm,
-                   r.max_opening_deg)
+                   r.max_opening_deg, working_volume(rig, r))
 
     # ---------------------------------------------------------------- association
     def associate(self, detections: list[list], cls: int,
@@ -386,6 +389,11 @@ class Reconstructor:
                       if np.isfinite(t.keypoints_mm[WRIST]).all() or np.isfinite(t.keypoints_mm[:2]).all())
         beans = tuple(b for b in self._beans(self.associate(detections, BEAN, priors.get(BEAN)))
                       if np.isfinite(b.position_mm).all())
+        if self.volume is not None:
+            n = len(tools) + len(beans)
+            tools = tuple(t for t in tools if self.volume.holds(t.keypoints_mm))
+            beans = tuple(b for b in beans if self.volume.holds(b.position_mm))
+            self.implausible += n - len(tools) - len(beans)
         sums, count = 0.0, 0
         for t in tools:
             for k in range(4):

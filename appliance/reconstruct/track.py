@@ -54,16 +54,22 @@ class _Track:
     last_seen_s: float
     filt: OneEuro
     filt_dir: OneEuro | None = None
+    hits: int = 0             # frame sets in a row it was seen in enough views, while tentative (id 0)
 
 
 class Tracker:
     def __init__(self, smoothing: bool = True, min_cutoff_hz: float = 10.0, beta: float = 1.0,
                  hold_ms: float = 300.0, tool_gate_mm: float = 40.0, bean_gate_mm: float = 12.0,
-                 birth_views: int = 3):
+                 birth_views: int = 3, bean_birth_views: int = 3, confirm_sets: int = 1):
         self.smoothing = smoothing
-        # a tool no track claims starts one only with its wrist in this many views: two rays
-        # always nearly meet, so a two-view wrist cannot be checked (reconstruct.birth_views)
+        # a tool no track claims starts one only with its wrist in this many views, a bean only
+        # seen in this many: two rays always nearly meet, so a two-view point cannot be checked
+        # (reconstruct.birth_views, bean_birth_views); it is held back until a third view confirms it
         self.birth_views = int(birth_views)
+        self.bean_birth_views = int(bean_birth_views)
+        # ... and is published once seen so in this many frame sets in a row (reconstruct.confirm_sets):
+        # three views' false detections meet by chance now and then, but not frame after frame
+        self.confirm_sets = max(1, int(confirm_sets))
         self.params = (min_cutoff_hz, beta)
         self.hold_s = hold_ms / 1000
         self.gates = (tool_gate_mm, bean_gate_mm)
@@ -76,7 +82,8 @@ class Tracker:
         """From an ApplianceConfig's reconstruct section (smoothing, One-Euro, hold, birth views)."""
         r = cfg.reconstruct
         return cls(r.smoothing, r.one_euro_min_cutoff_hz, r.one_euro_beta, r.hold_ms,
-                   birth_views=r.birth_views)
+                   birth_views=r.birth_views, bean_birth_views=r.bean_birth_views,
+                   confirm_sets=r.confirm_sets)
 
     def _match(self, tracks, points, gate):
         """Greedy nearest assignment of points (N, 3) to tracks; -1 = new."""
@@ -123,29 +130,37 @@ class Tracker:
     def _update(self, tracks, estimates, t_s, kind):
         pts = np.array([self._anchor(e) for e in estimates]).reshape(-1, 3)
         assign = self._match(tracks, pts, self.gates[kind])
-        out, used = [], set()
+        birth = self.birth_views if kind == GRASPER else self.bean_birth_views
+        out, seen = [], set()
         for est, j in zip(estimates, assign):
-            if j == -1 and kind == GRASPER and est.used[WRIST].sum() < self.birth_views:
-                continue
+            views = int(est.used[WRIST].sum() if kind == GRASPER else est.used.sum())
             if j == -1:
-                tr = _Track(self._next[kind], est, t_s, OneEuro(*self.params),
+                if views < birth:
+                    continue
+                tr = _Track(0, est, t_s, OneEuro(*self.params),
                             OneEuro(*self.params) if kind == GRASPER else None)
-                self._next[kind] += 1
                 tracks.append(tr)
             else:
                 tr = tracks[j]
-                used.add(j)
+            if not tr.id:               # tentative: seen in enough views frame set after frame set?
+                if views < birth:
+                    continue            # not confirmed, and dropped below
+                tr.hits += 1
+                if tr.hits >= self.confirm_sets:
+                    tr.id = self._next[kind]
+                    self._next[kind] += 1
+            seen.add(id(tr))
             tr.last_seen_s = t_s
             est = self._smooth(tr, est, t_s) if self.smoothing else est
             est = dataclasses.replace(est, track_id=tr.id)
             tr.last = est
-            out.append(est)
-        new_ids = {e.track_id for e in out}
+            if tr.id:
+                out.append(est)
         keep = []
         for tr in tracks:
-            if tr.id in new_ids:
+            if id(tr) in seen:
                 keep.append(tr)
-            elif t_s - tr.last_seen_s <= self.hold_s:
+            elif tr.id and t_s - tr.last_seen_s <= self.hold_s:
                 keep.append(tr)
                 out.append(dataclasses.replace(tr.last, held=True))
         tracks[:] = keep
