@@ -6,6 +6,8 @@
 #   deploy/install.sh --enable     also enable and start easyvis-appliance.service
 #   deploy/install.sh --dry-run    print the steps (as "+ command"), change nothing
 # Options: --prefix DIR (default /opt/easyvis), --config FILE (default config/box-v4l2.toml).
+# The venv is built from PYTHON (default Debian's /usr/bin/python3), which the service user must
+# be able to run.
 set -euo pipefail
 
 SRC=$(cd "$(dirname "$0")/.." && pwd)
@@ -31,6 +33,36 @@ while (($#)); do
   shift
 done
 case "$PREFIX" in /|/usr|/etc|/var|"") echo "install.sh: refusing --prefix $PREFIX" >&2; exit 2 ;; esac
+
+# The venv's bin/python is a link to the interpreter it was made from. One under /root (pyenv,
+# conda: root's `python3`) cannot be run by the service user, and the service then fails with
+# "Permission denied". Debian's interpreter, unless PYTHON says otherwise; refused if the
+# service user could not run it.
+PY=${PYTHON:-/usr/bin/python3}
+# Can users other than root run $1? The file and every folder above it open to others
+# (group access is not counted: the service user is in no group of root's).
+others_can_run() {
+  local p mode
+  p=$(realpath -e "$1" 2>/dev/null) || return 1
+  mode=$(stat -c %A "$p"); [[ ${mode:9:1} == [xt] ]] || return 1
+  while [[ $p != / ]]; do
+    p=$(dirname "$p")
+    mode=$(stat -c %A "$p"); [[ ${mode:9:1} == [xt] ]] || return 1
+  done
+}
+refuse_python() {
+  echo "install.sh: $1 is $(realpath -m "$1"), which the service user $USER_NAME cannot run" \
+       "(a folder on its way or the file is closed to other users); $2" >&2
+  exit 1
+}
+if [[ ! -x "$PY" ]]; then
+  echo "install.sh: no Python at $PY: apt-get install python3 python3-venv, or set PYTHON=" >&2
+  exit 1
+fi
+others_can_run "$PY" || refuse_python "$PY" "build the venv from Debian's: PYTHON=/usr/bin/python3 $0"
+if [[ -e "$PREFIX/.venv/bin/python" ]] && ! others_can_run "$PREFIX/.venv/bin/python"; then
+  refuse_python "$PREFIX/.venv/bin/python" "remove the venv (rm -rf $PREFIX/.venv) and run $0 again"
+fi
 
 say() { printf '==> %s\n' "$*"; }
 # Run a command, or in a dry run print it quoted so it can be pasted.
@@ -82,8 +114,11 @@ else
   run find "$PREFIX" -path "$PREFIX/.venv" -prune -o -exec chmod u+rwX,go+rX,go-w {} +
 fi
 
-say "virtual environment: $PREFIX/.venv"
-run "$PREFIX/deploy/bootstrap.sh"
+say "virtual environment: $PREFIX/.venv (from $PY)"
+run env PYTHON="$PY" "$PREFIX/deploy/bootstrap.sh"
+if ((!DRY)) && ! others_can_run "$PREFIX/.venv/bin/python"; then
+  refuse_python "$PREFIX/.venv/bin/python" "remove the venv (rm -rf $PREFIX/.venv) and run $0 again"
+fi
 
 say "configuration: $ETC"
 run install -d -m 0750 -o root -g "$USER_NAME" "$ETC"

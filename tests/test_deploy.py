@@ -1,6 +1,7 @@
 """deploy/ and udev/: the unit passes systemd-analyze verify, install.sh parses and dry-runs, the rules lint."""
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -60,8 +61,35 @@ def test_unit_has_the_service_contract():
     for key in ("ProtectSystem", "ProtectHome", "PrivateTmp", "NoNewPrivileges"):
         assert s[key] in (["strict"], ["yes"]), key
     assert s["DevicePolicy"] == ["closed"]
-    assert {"char-video4linux rw", "char-usb_device rw"} <= set(s["DeviceAllow"])
+    # cameras by class (a replugged one comes back under another node); of USB only the arrays'
+    # trigger devices, by the names the udev rules give them
+    assert s["DeviceAllow"] == ["char-video4linux rw", "/dev/easyvis/array0/trigger rw",
+                                "/dev/easyvis/array1/trigger rw", "char-drm rw"]
+    rules = RULES.read_text()
+    for dev in ("array0/trigger", "array1/trigger"):
+        assert f'SYMLINK+="easyvis/{dev}"' in rules
     assert "PrivateDevices" not in s      # it would hide the cameras
+
+
+def _size(value: str) -> int:
+    return int(value[:-1]) << {"K": 10, "M": 20, "G": 30}[value[-1]]
+
+
+def test_unit_limits_memory_and_tasks_and_stays_exposed_little(tmp_path: Path):
+    s = unit_settings(UNIT.read_text())
+    high, top = _size(s["MemoryHigh"][0]), _size(s["MemoryMax"][0])
+    # the soaks' resident size is 313-400 MB (docs/results.md): at least twice that before reclaim
+    assert 800 << 20 <= high < top <= 2 << 30
+    assert 128 <= int(s["TasksMax"][0]) <= 1024
+    assert s["Environment"].count("ORT_DISABLE_TELEMETRY=1") == 1
+    if shutil.which("systemd-analyze") is None:
+        pytest.skip("systemd-analyze not installed (apt install systemd)")
+    copy = tmp_path / UNIT.name
+    copy.write_text(UNIT.read_text().replace(f"ExecStart={EXEC} ", f"ExecStart={sys.executable} "))
+    res = subprocess.run(["systemd-analyze", "security", "--offline=yes", str(copy)],
+                         capture_output=True, text=True, timeout=60)
+    m = re.search(r"Overall exposure level for \S+: ([\d.]+)", res.stdout)
+    assert m and float(m.group(1)) <= 1.6, res.stdout[-600:]
 
 
 def test_install_script_parses():
@@ -89,7 +117,7 @@ def test_install_dry_run_prints_steps_and_changes_nothing(tmp_path: Path):
     assert f"+ install -d -m 0755 {prefix}" in lines
     assert any(line.startswith(f"+ tar -C {REPO} --exclude=./.venv ") and
                line.endswith(f"-cf - . | tar -C {prefix} --no-same-owner -xf -") for line in lines)
-    assert f"+ {prefix}/deploy/bootstrap.sh" in lines
+    assert f"+ env PYTHON=/usr/bin/python3 {prefix}/deploy/bootstrap.sh" in lines     # Debian's
     assert "+ install -d -m 0750 -o root -g easyvis /etc/easyvis" in lines
     if not Path("/etc/easyvis/box.toml").exists():
         assert f"+ install -m 0640 -o root -g easyvis {config} /etc/easyvis/box.toml" in lines
@@ -104,6 +132,29 @@ def test_install_dry_run_prints_steps_and_changes_nothing(tmp_path: Path):
     assert at == sorted(at)
 
 
+def test_install_refuses_an_interpreter_the_service_user_cannot_run(tmp_path: Path):
+    """root's pyenv python3 gave a venv `appliance` failed in with "Permission denied" for easyvis."""
+    private = tmp_path / "root-home" / ".pyenv" / "bin"
+    private.mkdir(parents=True)
+    (private / "python3").symlink_to(Path(sys.executable).resolve())
+    os.chmod(tmp_path / "root-home", 0o700)
+    prefix = tmp_path / "opt"
+    env = dict(os.environ, PYTHON=str(private / "python3"))
+    res = subprocess.run(["bash", str(INSTALL), "--dry-run", "--prefix", str(prefix)], env=env,
+                         capture_output=True, text=True, timeout=30)
+    assert res.returncode == 1 and res.stdout == "", res.stdout
+    assert res.stderr.startswith(f"install.sh: {private / 'python3'} is ") and \
+        "which the service user easyvis cannot run" in res.stderr and \
+        "PYTHON=/usr/bin/python3" in res.stderr, res.stderr
+    # a venv left in the prefix from such an interpreter: refused, with the fix
+    (prefix / ".venv" / "bin").mkdir(parents=True)
+    (prefix / ".venv" / "bin" / "python").symlink_to(private / "python3")
+    res = subprocess.run(["bash", str(INSTALL), "--dry-run", "--prefix", str(prefix)],
+                         capture_output=True, text=True, timeout=30)
+    assert res.returncode == 1 and f"remove the venv (rm -rf {prefix}/.venv)" in res.stderr, res.stderr
+    os.chmod(tmp_path / "root-home", 0o755)
+
+
 def test_install_rejects_bad_options():
     res = subprocess.run(["bash", str(INSTALL), "--dryrun"], capture_output=True, text=True)
     assert res.returncode == 2 and res.stderr.startswith("install.sh: unknown option --dryrun\n")
@@ -113,14 +164,14 @@ def test_install_rejects_bad_options():
 
 RULE_TOKEN = re.compile(r'^(?P<key>[A-Z]+)(\{(?P<attr>[A-Za-z0-9_]+)\})?(?P<op>==|!=|\+=|:=|=)"(?P<value>[^"]*)"$')
 MATCH_KEYS = {"ACTION", "SUBSYSTEM", "KERNEL", "KERNELS", "ATTR", "ATTRS", "ENV"}
-ASSIGN_KEYS = {"GROUP", "MODE", "SYMLINK", "GOTO", "LABEL"}
+ASSIGN_KEYS = {"GROUP", "MODE", "SYMLINK", "GOTO", "LABEL", "TAG", "RUN"}
 
 
 def test_udev_rules_lint():
     """udevadm verify is not in systemd 252: check the grammar of every rule line here."""
     lines = RULES.read_text().splitlines()
     rules = [l for l in lines if l.strip() and not l.startswith("#")]
-    commented = [l[1:] for l in lines if l.startswith("#SUBSYSTEM")]
+    commented = [l[1:] for l in lines if l.startswith(("#SUBSYSTEM", "#ACTION"))]
     names = []
     labels, gotos = set(), set()
     for line in rules + commented:
@@ -140,9 +191,15 @@ def test_udev_rules_lint():
                 assert value == "0660"
             if key == "GROUP":
                 assert value == "easyvis"
+            if key == "TAG":
+                assert value == "systemd"
+            if key == "RUN":                  # an array's trigger back: the service may open it again
+                assert value == "/usr/bin/systemctl --no-block try-restart easyvis-appliance.service"
+                assert 'ACTION=="add"' in line
     assert gotos == labels == {"easyvis_end"}
-    assert names and all(re.fullmatch(r"easyvis/array\d+/cam\d+", n) for n in names)
+    assert names and all(re.fullmatch(r"easyvis/array\d+/(cam\d+|trigger)", n) for n in names)
     assert len(names) == len(set(names))
-    # Every naming rule keeps to capture nodes.
-    assert all('ATTR{index}=="0"' in l for l in rules + commented if "SYMLINK" in l)
+    # Every camera naming rule keeps to capture nodes; a trigger is a whole USB device.
+    assert all('ATTR{index}=="0"' in l for l in rules + commented if "SYMLINK" in l and "/cam" in l)
+    assert all('ENV{DEVTYPE}=="usb_device"' in l for l in rules + commented if "/trigger" in l)
     assert "udevadm info" in RULES.read_text()

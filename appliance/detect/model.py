@@ -43,6 +43,7 @@ import numpy as np
 from appliance.errors import ModelError
 from appliance.detect.head import HeadModel
 from appliance.detect.onnx_model import make_session, read_model_info
+from appliance.detect.runtime import onnxruntime
 from appliance.detect.windows import merge_refined
 from appliance.skeleton import CLASSES, GRASPER, KEYPOINTS
 
@@ -156,7 +157,7 @@ class Detector:
         self.refine_min_score = self.conf_threshold if refine_min_score is None else float(refine_min_score)
         self.refine_max_per_view = int(refine_max_per_view)
         providers = list(providers)
-        import onnxruntime as ort
+        ort = onnxruntime()             # telemetry off, its logger quiet (detect/runtime.py)
 
         # TensorRT builds its engine for a range of input shapes, known only after the metadata is
         # read: read it with a CPU session first.

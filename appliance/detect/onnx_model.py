@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
+from appliance.detect.runtime import log_severity, onnxruntime
 from appliance.errors import ModelError
 
 log = logging.getLogger("appliance.detect.model")
@@ -88,7 +89,7 @@ def read_model_info(session, path: Path) -> ModelInfo:
 def make_session(path: Path, providers: Sequence[str], threads: int, spin: bool,
                   trt_shape: tuple[str, int, tuple[int, int]] | None = None):
     """An ONNX Runtime session on the providers of ``providers`` that are present, in that order."""
-    import onnxruntime as ort
+    ort = onnxruntime()                 # telemetry off, its logger quiet (detect/runtime.py)
 
     if not path.is_file():
         raise ModelError(f"{path}: model file not found; set detector.model in the config or export "
@@ -107,7 +108,7 @@ def make_session(path: Path, providers: Sequence[str], threads: int, spin: bool,
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
-    opts.log_severity_level = 3
+    opts.log_severity_level = log_severity()
     # The memory-pattern planner keeps one arena plan per batch size seen (5 views, 10 windows,
     # ...): 26 MB more at 10 views, for no measurable speed (bench detector).
     opts.enable_mem_pattern = False
