@@ -13,8 +13,10 @@ from appliance.cli.bench_eval import register_bench_detector, register_bench_pip
 from appliance.cli.background import register as register_background
 from appliance.cli.calibrate import register as register_calibrate
 from appliance.cli.certs import register as register_certs
+from appliance.cli.chaos import register as register_chaos
 from appliance.cli.common import training_venv, with_config
 from appliance.cli.dataset import register as register_dataset
+from appliance.cli.router import register as register_router
 from appliance.cli.display import register_display
 from appliance.cli.eval_detector import register as register_eval_detector
 from appliance.cli.session import register as register_session
@@ -200,6 +202,8 @@ def build_parser() -> argparse.ArgumentParser:
     register_background(sub)
     register_display(sub)
     register_certs(sub)
+    register_router(sub)
+    register_chaos(sub)
     return p
 
 
