@@ -35,7 +35,8 @@ def small(gl_ctx):
 
 def test_the_floor_is_within_a_millimetre_of_the_truth(small):
     """Rendered from each view, the mesh's depth over the floor that three or more cameras see
-    is within 1 mm of the truth by the median (0.07 mm measured) and covers most of it."""
+    is within 1 mm of the truth by the median (0.1 mm measured at 320x240) and covers it; the
+    tenth of it farthest off is where a surface was guessed (under 5 mm)."""
     rig, renderer, truth, cap = small
     renderer.set_background(cap.mesh)
     depths = [t.depth for t in truth]
@@ -43,18 +44,39 @@ def test_the_floor_is_within_a_millimetre_of_the_truth(small):
         view = renderer.render(Scene((), ()), cam, depth=True)
         f = rq.floor_error(cam, view.depth, truth[v], rq.seen_by(rig, cam, truth[v].depth, depths))
         assert f["pixels"] > 10000
-        assert f["median_mm"] < 1.0 and f["p90_mm"] < 2.0
-        assert f["covered"] > 0.8
+        assert f["median_mm"] < 1.0 and f["p90_mm"] < 5.0
+        assert f["covered"] > 0.95
 
 
 def test_the_mesh_is_textured_from_the_views(small):
     """Each view sees its own image again where it owns the surface: the capture's colours are
-    the photographs' (PSNR over the covered pixels well above what a grey box gives)."""
+    the photographs' (PSNR over the covered pixels well above what a grey box gives; SSIM 0.88
+    at 320x240, where the seams between the views' patches weigh more)."""
     rig, renderer, truth, cap = small
     renderer.set_background(cap.mesh)
     row, _ = rq.score_view(renderer, rig.cameras[2], truth[2].image, np.ones((240, 320), bool))
-    assert row["covered"] > 0.5
-    assert row["psnr_covered_db"] > 20 and row["ssim_covered"] > 0.9
+    assert row["covered"] > 0.9
+    assert row["psnr_covered_db"] > 20 and row["ssim_covered"] > 0.85
+
+
+def test_what_no_two_views_match_is_guessed_behind_what_they_did(small):
+    """The walls (one flat grey) match at any depth: left open without background.fill_unmatched,
+    given a surface with it, set back so the measured floor stays where it was measured."""
+    rig, renderer, truth, cap = small
+    open_ = reconstruct_background(rig, [t.image for t in truth], None, Background(fill_unmatched=False))
+    walls = (truth[2].ids == 1) & (truth[2].depth > 0)
+    cam = rig.cameras[2]
+    u, v = np.meshgrid(np.arange(320.0), np.arange(240.0))
+    X = ((np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(cam.K).T) * truth[2].depth[..., None] - cam.t) @ cam.R
+    walls &= X[..., 2] > 5.0                                      # off the floor: the walls
+    got = {}
+    for name, c in (("open", open_), ("filled", cap)):
+        renderer.set_background(c.mesh)
+        got[name] = renderer.render(Scene((), ()), cam, depth=True).depth
+    assert np.isfinite(got["open"][walls]).mean() < 0.2
+    assert np.isfinite(got["filled"][walls]).mean() > 0.9
+    floor_open = np.isfinite(got["open"]) & ~walls & (truth[2].ids == 1)
+    assert np.median(np.abs(got["filled"] - got["open"])[floor_open]) < 0.05
 
 
 def test_the_glb_round_trip_keeps_mesh_and_texture(small, tmp_path):
@@ -135,7 +157,7 @@ def test_five_views_at_full_size_in_under_30_s(gl_ctx):
     cap = reconstruct_background(rig.subset(keep), [im for i, im in enumerate(images) if i != held], None)
     renderer.set_background(cap.mesh)
     row, view = rq.score_view(renderer, rig.cameras[held], images[held], np.ones((480, 640), bool))
-    assert row["ssim_covered"] >= 0.9 and row["covered"] > 0.5
+    assert row["ssim_covered"] >= 0.9 and row["covered"] > 0.9
     seen = rq.seen_by(rig.subset(keep), rig.cameras[held], truth[held].depth, [depths[i] for i in range(5) if i != held])
     assert rq.floor_error(rig.cameras[held], view.depth, truth[held], seen)["median_mm"] < 1.0
     renderer.release()

@@ -60,16 +60,16 @@ def test_psnr():
 @pytest.mark.slow
 def test_leave_one_out_on_the_simulated_box(gl_ctx):
     """At 320x240: each view left out of the capture is reproduced from the other four with
-    SSIM >= 0.9 over what they cover (about 0.94 measured), and their floor is within 1 mm of
-    the truth in it; the whole image scores lower where walls and hidden floor stay black."""
+    SSIM >= 0.85 over the 90% and more of it they cover (0.87-0.88 measured; 0.92 at 640x480),
+    and their floor is within 1 mm of the truth in it."""
     rig = sim_rig(["left"], 320, 240)
     renderer = Renderer(320, 240, ctx=gl_ctx)
     truth = rq.true_views(rig, renderer)
     rep = rq.leave_one_out(rig, [t.image for t in truth], None, Background(), ctx=gl_ctx, truth=truth)
     assert [r["view"] for r in rep["held_out"]] == rig.names
     for r in rep["held_out"]:
-        assert r["ssim_covered"] >= 0.9 and r["covered"] > 0.45
-        assert r["ssim"] < r["ssim_covered"]
+        assert r["ssim_covered"] >= 0.85 and r["covered"] > 0.9
+        assert r["ssim"] >= 0.8
         assert r["floor"]["median_mm"] < 1.0 and r["floor"]["covered"] > 0.8
     assert "mean" in rq.format_row(rep["mean"]) and rep["mean"]["floor_median_mm"] < 1.0
     renderer.release()

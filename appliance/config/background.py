@@ -51,6 +51,13 @@ class Background(Strict):
     max_hole_px: int = Field(400, ge=0, description=(
         "after fusion, a hole in a view's depth up to this many pixels is filled from its rim "
         "(a pixel that failed to match by chance, a speck of glare); larger ones stay open"))
+    fill_unmatched: bool = Field(True, description=(
+        "what no two views agree on (a flat wall, a cup's plain side) still gets a surface, "
+        "guessed from around it and set back behind what was measured, with its own view's "
+        "colours; false: it stays open"))
+    fill_push: float = Field(0.03, ge=0, lt=0.5, description=(
+        "how far behind, as a fraction of its depth, a guessed surface is set: a measured surface "
+        "of another view in the same place is drawn in front of it"))
     grid_px: int = Field(2, ge=1, le=16, description=(
         "mesh vertex spacing in each view's image; the texture keeps the full resolution"))
     max_jump: float = Field(0.05, gt=0, lt=1, description=(

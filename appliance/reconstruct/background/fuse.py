@@ -84,9 +84,34 @@ def fuse(cameras: list[Camera], depths: list[np.ndarray], p: Background) -> tupl
         own = keep & (finest_view == r)
         # a filled hole is this view's where the view owns the surface around it
         own |= filled & cv2.dilate(own.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        if p.fill_unmatched and np.isfinite(d).any():
+            d, guessed = guess(d, p.fill_push)
+            own |= guessed
         fused.append(d)
         owned.append(own)
     return fused, owned
+
+
+def guess(depth: np.ndarray, push: float) -> tuple[np.ndarray, np.ndarray]:
+    """``depth`` with every pixel still unknown given one from around it (inverse depth spread
+    inward from the known rim), set ``push`` farther back so that a surface another view did
+    measure is drawn in front of it; and the mask of the guessed pixels. A flat wall, which
+    matches at any depth, then still shows its colour, at about the depth where the floor meets
+    it; a cup's unmatched side is painted over the floor behind it."""
+    known = np.isfinite(depth)
+    inv = _fill_inverse(depth, known, ~known)
+    guessed = ~known & (inv > 0)
+    with np.errstate(divide="ignore"):
+        out = np.where(known, depth, np.where(guessed, (1.0 + push) / np.where(guessed, inv, 1.0), np.nan))
+    return out.astype(np.float32), guessed
+
+
+def _fill_inverse(depth: np.ndarray, known: np.ndarray, holes: np.ndarray) -> np.ndarray:
+    """(H, W) inverse depth (1/mm) of ``depth`` where ``known``, spread into ``holes`` (0 where
+    nothing reached). OpenCV's inpainting in 1/m: Telea's is noisy on a float image (a constant
+    comes back +-10%) and worse at 1/mm scale; Navier-Stokes keeps a constant and a gradient."""
+    inv = np.where(known, 1000.0 / np.where(known, depth, 1.0), 0.0).astype(np.float32)
+    return cv2.inpaint(inv, holes.astype(np.uint8), 3, cv2.INPAINT_NS) / 1000.0
 
 
 def tidy(depth: np.ndarray, min_patch_px: int, max_hole_px: int) -> tuple[np.ndarray, np.ndarray]:
@@ -106,8 +131,7 @@ def tidy(depth: np.ndarray, min_patch_px: int, max_hole_px: int) -> tuple[np.nda
         hole[labels[0, 0]] = hole[labels[0, 0]] and ok[0, 0]    # never the open region outside
         filled = hole[labels] & ~ok
         if filled.any():
-            inv = np.where(ok, 1.0 / np.where(ok, depth, 1.0), 0.0).astype(np.float32)
-            inv = cv2.inpaint(inv, filled.astype(np.uint8), 3, cv2.INPAINT_TELEA)
+            inv = _fill_inverse(depth, ok, filled)
             with np.errstate(divide="ignore"):
                 depth = np.where(ok | filled, 1.0 / np.where(ok | filled, inv, 1.0), np.nan)
                 depth[filled & ~(inv > 0)] = np.nan
