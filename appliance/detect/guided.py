@@ -20,7 +20,9 @@ every frame set costs about the same (a full pass of all views is the latency p9
 otherwise). Early full passes still cover every view.
 
 Searching (staggered, 4 views or more): while nothing is tracked, half the views have
-their whole frame each frame set, in turn, instead of every view (5 views: 2 or 3).
+their whole frame each frame set, in turn, instead of every view (5 views: 2 or 3); once
+two of them agree on a tool, every view's, as long as three views show it and until it is
+tracked (a new tool waits reconstruct.confirm_sets frame sets from birth_views views).
 
 ``max_windows``: between full passes, at most this many windows per frame set,
 shared round-robin by the tracked tools, each taking its views in turn from k; a
@@ -68,8 +70,11 @@ class GuidedStage:
 
     def __init__(self, detector: Detector, rig: Rig, full_every: int, min_views: int = 2,
                  staggered: bool = False, max_windows: int = 0, pose_every: int = 1,
-                 defer_full: bool = False, tuning: DetectorConfig | None = None):
+                 defer_full: bool = False, tuning: DetectorConfig | None = None, confirm_sets: int = 1):
         t = tuning or DetectorConfig()      # the follow and window tunables (config.Detector)
+        # a new tool is published after this many frame sets in a row from birth_views views
+        # (reconstruct.confirm_sets): a search's half of the views cannot give them (_tool_in_view)
+        self.confirm_sets = int(confirm_sets)
         self.staggered = bool(staggered)
         self.pose_every = int(pose_every) if detector.head is not None else 1
         # the staggered whole frames run in observe(), after the pose is out (needs the head model
@@ -85,6 +90,7 @@ class GuidedStage:
         # view -> (frame set, (n, 2) wrists) of the graspers no tracked tool explained in its whole frame
         self._unexplained: dict[int, tuple[int, np.ndarray]] = {}
         self.came_in_px = t.came_in_px
+        self._coming = 0               # whole passes left for a tool nothing tracks yet; -1 spent
         self._plan: tuple | None = None  # (fs, *the passes): see _plan_for
         self._k = 0                    # frame sets seen: the stagger's phase
         self.detector = detector
@@ -104,11 +110,13 @@ class GuidedStage:
         self._sizes = np.array([c.size for c in rig.cameras], float)   # (V, 2) width, height
 
     @classmethod
-    def from_config(cls, cfg: DetectorConfig, detector: Detector, rig: Rig, min_views: int) -> GuidedStage:
-        """The stage as ``[detector]`` sets it (``full_every`` > 1); ``min_views`` from ``[reconstruct]``."""
+    def from_config(cls, cfg: DetectorConfig, detector: Detector, rig: Rig, min_views: int,
+                    confirm_sets: int = 1) -> GuidedStage:
+        """The stage as ``[detector]`` sets it (``full_every`` > 1); ``min_views`` and
+        ``confirm_sets`` from ``[reconstruct]``."""
         return cls(detector, rig, cfg.full_every, min_views, staggered=cfg.staggered,
                    max_windows=cfg.max_windows, pose_every=cfg.pose_every, defer_full=cfg.defer_full,
-                   tuning=cfg)
+                   tuning=cfg, confirm_sets=confirm_sets)
 
     def counters(self) -> dict[str, int]:
         return model_counters(self.detector, {
@@ -120,7 +128,7 @@ class GuidedStage:
         """Nothing tracked since the last full pass (staggered, 4 views or more): the search for
         a tool looks at half the views a frame set, in turn (two views that see it triangulate it)."""
         return (self.staggered and len(self.rig) >= 4 and not self._heads and not self._force_full
-                and self._since_full is not None)
+                and self._since_full is not None and self._coming <= 0)
 
     def _due_full(self) -> bool:
         return (self._force_full or self._since_full is None or not self._heads
@@ -181,6 +189,7 @@ class GuidedStage:
             self._beans = [[d for d in v if d.cls != GRASPER] for v in dets]
             self._since_full, self._force_full = 0, False
             self.full_passes += 1
+            self._tool_in_view(not self._heads and self._in_view(dets, range(len(dets)), 3))
             return dets
         self._since_full += 1
         if self._heads:
@@ -317,16 +326,43 @@ class GuidedStage:
                 added = True
         if added and self._came_in():
             self._force_full = True
+        if not self._heads:           # searching: two of these views agree on a tool, every view looks
+            self._tool_in_view(self._in_view(whole, full, 2))
         return whole, seen
+
+    def _tool_in_view(self, seen: bool) -> None:
+        """``seen``: the whole frames just run show a tool that nothing tracks. With confirm_sets > 1
+        every view's whole frame then runs each frame set, up to 2 x confirm_sets in a row, until it
+        is tracked: a new tool is published only once reconstructed from birth_views views in
+        confirm_sets frame sets in a row, and a search's half of the views (5 views: 3 and 2 in
+        turn) never gave that, so a tool that came in was never published (issue 20). Spent, the
+        search goes on until its whole frames show no tool (a tool the tracker will not take)."""
+        if self.confirm_sets <= 1 or not seen:
+            self._coming = 0
+        elif self._coming == 0:
+            self._coming = 2 * self.confirm_sets
+        elif self._coming > 0:
+            self._coming = self._coming - 1 or -1
+
+    def _in_view(self, dets: list[list[Detection]], views, least: int) -> bool:
+        """Graspers in ``least`` of ``views`` or more, two views' wrists triangulating to one point."""
+        found = [(v, np.array([d.keypoints[WRIST] for d in dets[v] if d.cls == GRASPER], float).reshape(-1, 2))
+                 for v in views if dets[v]]
+        found = [(v, uv) for v, uv in found if len(uv)]
+        return len(found) >= least and self._agree(found)
 
     def _came_in(self) -> bool:
         """A tool came in: graspers that no tracked tool explains, in the whole frames of two
         views within one staggered round, whose wrists triangulate to one point (a false
         detection seldom agrees with another view's). One view cannot triangulate a new tool,
         so then every view looks."""
-        recent = [(v, uv) for v, (k, uv) in self._unexplained.items() if self._k - k < self.full_every]
+        return self._agree([(v, uv) for v, (k, uv) in self._unexplained.items() if self._k - k < self.full_every])
+
+    def _agree(self, found: list[tuple[int, np.ndarray]]) -> bool:
+        """Two views of ``found`` (view, (n, 2) wrists px) with wrists that triangulate within
+        ``came_in_px`` of both."""
         V = len(self.rig)
-        for (a, uva), (b, uvb) in itertools.combinations(recent, 2):
+        for (a, uva), (b, uvb) in itertools.combinations(found, 2):
             ia, ib = np.meshgrid(np.arange(len(uva)), np.arange(len(uvb)), indexing="ij")
             uv = np.full((V, ia.size, 2), np.nan)
             uv[a], uv[b] = uva[ia.ravel()], uvb[ib.ravel()]
@@ -368,6 +404,8 @@ class GuidedStage:
             confirmed.append(np.full(V, self._k) if fresh else self._confirmed[old[0]].copy())
         if len(heads) < len(self._heads) or (self._heads and not heads):
             self._force_full = True                         # a tool was lost: look everywhere
+        if heads:
+            self._coming = 0
         self._heads, self._axes, self._confirmed = heads, axes, confirmed
 
     def _axis_px(self, tool, off: np.ndarray) -> np.ndarray:

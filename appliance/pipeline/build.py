@@ -164,7 +164,8 @@ def build_detector(cfg: ApplianceConfig, clip: Clip | None = None, rig: Rig | No
         return OracleStage(clip, bounce=cfg.source.fake.replay == "bounce")
     det = Detector.from_config(cfg.detector, cfg.resolve, frame_hw=_frame_hw(cfg))
     if cfg.detector.full_every > 1:
-        return GuidedStage.from_config(cfg.detector, det, rig or build_rig(cfg), cfg.reconstruct.min_views)
+        return GuidedStage.from_config(cfg.detector, det, rig or build_rig(cfg), cfg.reconstruct.min_views,
+                                       cfg.reconstruct.confirm_sets)
     return ModelStage(det)
 
 

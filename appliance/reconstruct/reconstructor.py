@@ -7,7 +7,9 @@
    the assignment with the least reprojection error (exhaustive over views).
 3. Triangulate every keypoint with confidence weights and view rejection; the
    shaft direction by eq. 1-2 (or through the tool's trocar port, where the
-   config gives the ports); the jaw opening angle at the wrist.
+   config gives the ports: the port whose line the views' shaft points fit,
+   a tracked tool's own unless another fits more views); the jaw opening angle
+   at the wrist.
 
 Detections are duck-typed: ``.cls``, ``.score``, ``.box`` (4,), ``.keypoints``
 (K, 2) image px, ``.kpt_conf`` (K,). Classes: 0 grasper, 1 bean.
@@ -295,14 +297,7 @@ class Reconstructor:
             rays = np.stack([self.rig[v].ray(uv[v, [WRIST, SHAFT]]) for v in sv])   # (n, 2, 3)
             rw, ra = rays[:, 0], rays[:, 1]
             u = oriented(shaft_direction(rw, ra, np.array([min(w[v, WRIST], w[v, SHAFT]) for v in sv])), X)
-        u, port = through_port(X[WRIST], u, self.ports, self.port_max_deg)
-        if not np.isfinite(port).all():
-            # fewer than two views saw the shaft, or too few to place it near a port: the port
-            # its track came through (a tool does not change trocars while tracked)
-            prior = self._prior_shaft(X[WRIST], shafts)
-            held, held_port = through_port(X[WRIST], prior, self.ports, self.port_max_deg)
-            if np.isfinite(held_port).all() or not np.isfinite(u).all():
-                u, port = held, held_port
+        u, port = self._shaft_port(X[WRIST], u, und, w, shafts)
         used = tri.used.copy()
         fit = None
         if self.jaw_length_mm > 0:
@@ -325,6 +320,56 @@ class Reconstructor:
         else:
             ang = np.nan
         return ToolEstimate(X, used.T.copy(), bpe, u, ang, uv, port_mm=port)
+
+    def _shaft_port(self, wrist: np.ndarray, u: np.ndarray, und: np.ndarray, w: np.ndarray,
+                    shafts: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The shaft direction (3,), shaft -> wrist, and the port (3,) it runs through (NaN: none) of
+        a tool with this ``wrist`` (3,), eq. 1-2 axis ``u`` (3,), keypoints ``und`` (V, 4, 2)
+        undistorted px and weights ``w`` (V, 4); ``shafts`` as for ``_prior_shaft``.
+
+        The port is the one whose line to the wrist the views' shaft points fit (``_port_fit``), not
+        the one eq. 1-2 points nearest: two views' planes always meet, so eq. 1-2 from two views
+        cannot be checked, and from more one stray shaft point turns it tens of degrees. A tracked
+        tool keeps its track's port (a tool does not change trocars while tracked) unless another
+        port fits more views; an untracked one needs two views fitting a port. Otherwise eq. 1-2
+        near a port, or alone, or the track's own direction. Both ways a wrong shaft held itself:
+        the head model's followed detections carry no shaft point to correct it (issue 20)."""
+        u_eq, port_eq = through_port(wrist, u, self.ports, self.port_max_deg)
+        held, held_port = through_port(wrist, self._prior_shaft(wrist, shafts), self.ports, self.port_max_deg)
+        if len(self.ports) and np.isfinite(wrist).all():
+            count, cost = self._port_fit(wrist, und, w)
+            best = int(np.lexsort((cost, -count))[0])      # the most views, then the nearest
+            if np.isfinite(held_port).all():
+                k = int(np.argmin(np.linalg.norm(self.ports - held_port, axis=1)))
+                if count[best] <= count[k]:
+                    return held, held_port
+            if np.isfinite(held_port).all() or count[best] >= 2:
+                d = wrist - self.ports[best]
+                return d / np.linalg.norm(d), self.ports[best].copy()
+        if np.isfinite(port_eq).all() or np.isfinite(u_eq).all():
+            return u_eq, port_eq
+        return held, held_port          # the tracked tool's own direction where no port is known (or NaN)
+
+    def _port_fit(self, wrist: np.ndarray, und: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per port (M,): in how many views the shaft point (und (V, 4, 2) undistorted px, weights
+        w (V, 4)) lies within twice ``reject_threshold_px`` of the line from that port to ``wrist``
+        (3,) as the view sees it, and the sum of those distances, each capped at 3 x the threshold.
+        Twice: a shaft point, on a bare shaft, is placed less surely than the head's keypoints (the
+        pose model's on the fake clip: 5.4 px from the line through the tool's port at the median,
+        12.7 px at the 90th percentile; from the other port's 115 px, 5 % of them within 20 px)."""
+        d = wrist - self.ports
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)                       # (M, 3) port -> wrist
+        ends = np.stack([np.broadcast_to(wrist, d.shape), wrist - 10.0 * d], axis=1)       # (M, 2, 3)
+        line = project(self.P, ends.reshape(-1, 3))
+        line = line.reshape(len(self.P), len(d), 2, 2)                           # (V, M, 2, 2): wrist, 10 mm up
+        a, e = line[:, :, 0], line[:, :, 1] - line[:, :, 0]
+        q = und[:, None, SHAFT] - a                                               # (V, M, 2)
+        t = np.clip(np.sum(q * e, axis=-1) / np.sum(e * e, axis=-1), 0.0, None)  # not past the wrist
+        dist = np.linalg.norm(q - t[..., None] * e, axis=-1)                    # (V, M)
+        seen = (w[:, SHAFT] > 0)[:, None] & np.isfinite(dist)
+        count = (seen & (dist <= 2 * self.reject_px)).sum(axis=0)
+        cost = np.where(seen, np.minimum(dist, 3 * self.reject_px), 0.0).sum(axis=0)
+        return count, cost
 
     def _prior_shaft(self, wrist: np.ndarray, tracked: np.ndarray | None) -> np.ndarray:
         """The shaft direction (3,) of the tracked tool (of ``tracked`` (T, 6): wrist, shaft
