@@ -245,3 +245,22 @@ def test_frame_sets_are_taken_apart_and_in_the_rig_s_order():
     assert all(m.all() for ms in masks for m in ms)
     with pytest.raises(ValueError, match="'c'"):
         take_framesets(Source(), None, 1, 0.0, 0, cameras=["a", "c"])
+
+
+def test_a_guess_stays_inside_what_the_view_saw():
+    """A guessed depth spreads a plane's inverse depth into the hole, set back by fill_push,
+    and never into pixels the view saw only a tool in (their colour is unknown)."""
+    from appliance.reconstruct.background.fuse import guess
+
+    depth = np.repeat((1.0 / (1 / 100.0 + (1 / 200.0 - 1 / 100.0) * np.linspace(0, 1, 60)))[:, None], 80, 1)
+    depth = depth.astype(np.float32)
+    truth = depth.copy()
+    depth[20:40, 10:70] = np.nan
+    seen = np.ones(depth.shape, bool)
+    seen[25:30, 30:40] = False
+    out, guessed = guess(depth, 0.03, seen)
+    assert guessed.sum() == 20 * 60 - 50 and not guessed[25:30, 30:40].any()
+    assert np.isnan(out[25:30, 30:40]).all()
+    ratio = out[guessed] / truth[guessed]      # the inverse depth runs linearly down the rows
+    assert abs(np.median(ratio) - 1.03) < 0.01 and np.abs(ratio - 1.03).max() < 0.15
+    assert np.array_equal(out[~np.isnan(depth)], depth[~np.isnan(depth)])

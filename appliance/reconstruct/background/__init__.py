@@ -87,7 +87,7 @@ def reconstruct_background(rig: Rig, images: list[np.ndarray], masks: list[np.nd
         depths.append(depth_map(cam, grey[v], masks[v], src, p).depth)
     seconds["depth"] = time.perf_counter() - t0
     t1 = time.perf_counter()
-    fused, owned = fuse(cams, depths, p)
+    fused, owned = fuse(cams, depths, p, seen=masks)
     seconds["fuse"] = time.perf_counter() - t1
     t2 = time.perf_counter()
     m = mesh(cams, colour, fused, owned, p)

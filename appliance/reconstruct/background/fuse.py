@@ -6,7 +6,10 @@
 2. ownership: each surface point belongs to the view that sees it at the finest scale
    (the fewest millimetres a pixel), so the views' patches tile the surface instead of
    lying over one another; a patch reaches one mesh cell past its edge, closing the seams;
-3. mesh: per view a grid of vertices every ``grid_px`` pixels, two triangles a cell unless
+3. guess (``fill_unmatched``): what is still unknown in a view gets a depth spread in from
+   around it, set ``fill_push`` behind, and is that view's to draw: a flat wall matches at
+   any depth but still has a colour, and a measured surface of another view stays in front;
+4. mesh: per view a grid of vertices every ``grid_px`` pixels, two triangles a cell unless
    the cell spans a depth discontinuity; the texture is the views' images side by side
    (an atlas), each vertex's uv the pixel it came from, so the texture keeps the images'
    full resolution whatever the grid.
@@ -47,9 +50,11 @@ def _in_view(cam: Camera, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
     return x.astype(np.float32), y.astype(np.float32), z
 
 
-def fuse(cameras: list[Camera], depths: list[np.ndarray], p: Background) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def fuse(cameras: list[Camera], depths: list[np.ndarray], p: Background,
+         seen: list[np.ndarray] | None = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """(fused depth maps, ownership masks), one per view: depths that enough other views agree
-    with, averaged over them; True where this view is the one to texture that point."""
+    with, averaged over them; True where this view is the one to texture that point. ``seen``:
+    per view (H, W) bool, where its image shows the box (a guess goes nowhere else)."""
     V = len(cameras)
     fused, owned = [], []
     scale = [d / c.K[0, 0] for c, d in zip(cameras, depths)]       # mm a pixel
@@ -64,10 +69,10 @@ def fuse(cameras: list[Camera], depths: list[np.ndarray], p: Background) -> tupl
             if s == r:
                 continue
             x, y, z = _in_view(cameras[s], X)
-            seen = cv2.remap(depths[s], x, y, cv2.INTER_LINEAR, borderValue=np.nan)
-            ok = np.abs(seen - z) <= p.consistency * z
+            there = cv2.remap(depths[s], x, y, cv2.INTER_LINEAR, borderValue=np.nan)
+            ok = np.abs(there - z) <= p.consistency * z
             # the agreeing view's surface point, back in this view: its depth here
-            Xs = _points_at(cameras[s], x, y, seen)
+            Xs = _points_at(cameras[s], x, y, there)
             zr = (Xs @ cam.R[2].astype(np.float32)) + np.float32(cam.t[2])
             ok &= np.isfinite(zr)
             total[ok] += zr[ok]
@@ -85,14 +90,14 @@ def fuse(cameras: list[Camera], depths: list[np.ndarray], p: Background) -> tupl
         # a filled hole is this view's where the view owns the surface around it
         own |= filled & cv2.dilate(own.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
         if p.fill_unmatched and np.isfinite(d).any():
-            d, guessed = guess(d, p.fill_push)
+            d, guessed = guess(d, p.fill_push, None if seen is None else seen[r])
             own |= guessed
         fused.append(d)
         owned.append(own)
     return fused, owned
 
 
-def guess(depth: np.ndarray, push: float) -> tuple[np.ndarray, np.ndarray]:
+def guess(depth: np.ndarray, push: float, seen: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``depth`` with every pixel still unknown given one from around it (inverse depth spread
     inward from the known rim), set ``push`` farther back so that a surface another view did
     measure is drawn in front of it; and the mask of the guessed pixels. A flat wall, which
@@ -101,6 +106,8 @@ def guess(depth: np.ndarray, push: float) -> tuple[np.ndarray, np.ndarray]:
     known = np.isfinite(depth)
     inv = _fill_inverse(depth, known, ~known)
     guessed = ~known & (inv > 0)
+    if seen is not None:          # never where the view saw only a tool: its colour is unknown
+        guessed &= seen
     with np.errstate(divide="ignore"):
         out = np.where(known, depth, np.where(guessed, (1.0 + push) / np.where(guessed, inv, 1.0), np.nan))
     return out.astype(np.float32), guessed
