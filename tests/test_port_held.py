@@ -51,7 +51,8 @@ def _shafts_only_in(dets, shafts: dict[int, np.ndarray]):
 
 def test_two_views_shaft_with_one_stray_point_does_not_move_a_tracked_tool_to_the_other_port(sim5, scenes):
     """One view's shaft point right, another's on the left port's line: eq. 1-2 alone puts the shaft
-    through the left port; the tool tracked through the right one keeps it (one view for each).
+    through the left port; the tool tracked through the right one keeps it (one view for each), as
+    it does when the stray point is the only shaft point (one view for the left port, none for it).
     Shaft points of three views on the left port's line move it there: a track that came through the
     wrong port is corrected by views that agree."""
     rig = sim5.rig
@@ -75,6 +76,10 @@ def test_two_views_shaft_with_one_stray_point_does_not_move_a_tracked_tool_to_th
             assert np.array_equal(t.port_mm, right), (i, good, bad)
             truth_dir = -fs.truth.shaft_axis[0]
             assert np.degrees(np.arccos(np.clip(t.shaft_dir @ truth_dir, -1, 1))) < 2.0
+            # the stray point alone, the one view with a shaft point (a pose-model window among
+            # followed views): it fits the left port's line only, and one view does not move a track
+            one = _shafts_only_in(dets, {bad: _on_port_line(rig, bad, X[WRIST], left, at)})
+            assert np.array_equal(rec(one, tracked).tools[0].port_mm, right), (i, bad)
         three = {v: _on_port_line(rig, v, X[WRIST], left, 40.0) for v in seen[:3]}
         assert np.array_equal(rec(_shafts_only_in(dets, three), tracked).tools[0].port_mm, left)
     assert stray >= 3, stray          # the case of issue 20 was made (eq. 1-2 alone took the left port)

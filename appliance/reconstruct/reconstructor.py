@@ -331,21 +331,22 @@ class Reconstructor:
         the one eq. 1-2 points nearest: two views' planes always meet, so eq. 1-2 from two views
         cannot be checked, and from more one stray shaft point turns it tens of degrees. A tracked
         tool keeps its track's port (a tool does not change trocars while tracked) unless another
-        port fits more views; an untracked one needs two views fitting a port. Otherwise eq. 1-2
-        near a port, or alone, or the track's own direction. Both ways a wrong shaft held itself:
-        the head model's followed detections carry no shaft point to correct it (issue 20)."""
+        port fits more views, and two at least (one view's stray point fits a line as well as its
+        own shaft); an untracked one takes a port that two views fit. Otherwise eq. 1-2 near a
+        port, or alone, or the track's own direction. Both ways a wrong shaft held itself: the head
+        model's followed detections carry no shaft point to correct it (issue 20)."""
         u_eq, port_eq = through_port(wrist, u, self.ports, self.port_max_deg)
         held, held_port = through_port(wrist, self._prior_shaft(wrist, shafts), self.ports, self.port_max_deg)
         if len(self.ports) and np.isfinite(wrist).all():
             count, cost = self._port_fit(wrist, und, w)
             best = int(np.lexsort((cost, -count))[0])      # the most views, then the nearest
-            if np.isfinite(held_port).all():
-                k = int(np.argmin(np.linalg.norm(self.ports - held_port, axis=1)))
-                if count[best] <= count[k]:
-                    return held, held_port
-            if np.isfinite(held_port).all() or count[best] >= 2:
+            tracked = np.isfinite(held_port).all()
+            k = int(np.argmin(np.linalg.norm(self.ports - held_port, axis=1))) if tracked else best
+            if count[best] >= 2 and (not tracked or count[best] > count[k]):
                 d = wrist - self.ports[best]
                 return d / np.linalg.norm(d), self.ports[best].copy()
+            if tracked:
+                return held, held_port
         if np.isfinite(port_eq).all() or np.isfinite(u_eq).all():
             return u_eq, port_eq
         return held, held_port          # the tracked tool's own direction where no port is known (or NaN)
