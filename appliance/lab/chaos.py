@@ -173,12 +173,12 @@ class Soak:
         self.args = argparse.Namespace(minutes=minutes, config=str(config), oracle=oracle, seed=seed,
                                        faults=list(faults))
         self.rng = random.Random(seed)
-        self.tmp = Path(tempfile.mkdtemp(prefix="chaos-soak-"))
-        self.stalled = self.tmp / "stalled"
-        self.port = free_port()
         base_cfg = Path(config)
         if not base_cfg.is_file():
             raise ApplianceError(f"--config {config}: no such file")
+        self.tmp = Path(tempfile.mkdtemp(prefix="chaos-soak-"))
+        self.stalled = self.tmp / "stalled"
+        self.port = free_port()
         data = soak_config(base_cfg, self.stalled, self.port, oracle)
         self.box = data.get("box", "box0")
         self.base = f"{data['zenoh'].get('prefix', 'easyvis')}/{self.box}"
@@ -194,9 +194,14 @@ class Soak:
         self.stderr = open(self.tmp / "daemon.stderr", "w")
         self.proc = subprocess.Popen([sys.executable, "-m", "appliance.cli", "run", "--config", str(self.cfg),
                                       "--quiet"], cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=self.stderr)
-        if not self.notify.ready.wait(300):
-            self.proc.kill()
-            raise ApplianceError(f"the daemon did not get ready in 300 s; see {self.tmp / 'daemon.stderr'}")
+        end = time.monotonic() + 300
+        while not self.notify.ready.wait(0.5):
+            if self.proc.poll() is not None or time.monotonic() > end:
+                why = (f"exited {self.proc.returncode}" if self.proc.poll() is not None else
+                       "did not get ready in 300 s")
+                self.proc.kill()
+                tail = (self.tmp / "daemon.stderr").read_text(errors="replace").strip().splitlines()[-1:]
+                raise ApplianceError(f"the daemon {why}: {tail[0] if tail else ''} (see {self.tmp / 'daemon.stderr'})")
         conf = {"mode": "client", "connect": {"endpoints": [f"tcp/127.0.0.1:{self.port}"]},
                 "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}
         self.session = zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
