@@ -39,7 +39,8 @@ def tool_mask(detections: list, shape: tuple[int, int], margin_px: int) -> np.nd
     return m.astype(bool)
 
 
-def clean_views(images: list[list[np.ndarray | None]], masks: list[list[np.ndarray]]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def clean_views(images: list[list[np.ndarray | None]],
+                masks: list[list[np.ndarray]]) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Per view the median image over the frame sets where the box is seen. ``images`` and
     ``masks``: N frame sets x V views (an image None: that view was missing). Returns V images
     and V masks (True where at least one frame saw the box)."""
@@ -98,6 +99,7 @@ def take_framesets(source, detect, frames: int, spacing_s: float, margin_px: int
         masks.append(ms)
         if progress:
             tools = sum(1 for d in dets for x in d if x.cls == GRASPER)
-            progress(f"background: frame set {len(images)}/{frames} (seq {fs.sequence}, {tools} tool views masked)")
+            progress(f"background: frame set {len(images)}/{frames} (seq {fs.sequence}, "
+                     f"{tools} graspers masked)")
     masks = [[m if m is not None else np.zeros(1, bool) for m in ms] for ms in masks]
     return images, masks
