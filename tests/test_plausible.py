@@ -167,9 +167,10 @@ def test_the_real_recording_through_the_daemon_publishes_no_tool_and_no_bean(cal
     assert len(poses) >= 30, (len(poses), err[-2000:])
     assert sum(len(p["beans"]) for p in poses) == 0, [p["beans"] for p in poses if p["beans"]]
     assert sum(len(p["tools"]) for p in poses) == 0, [p["tools"] for p in poses if p["tools"]]
-    lat = [st["latency"]["median_ms"] for st in stats if st["frames_processed"]]
+    lat = [st["latency"]["median_ms"] for st in stats if st["latency"]["median_ms"] is not None]
     assert lat and max(lat) < 2000, lat                # the live clock's, not another boot's
-    acq = [st["stages"]["acquire"]["median_ms"] for st in stats if "acquire" in st.get("stages", {})]
+    acq = [st["stages"]["acquire"]["median_ms"] for st in stats
+           if (st.get("stages") or {}).get("acquire", {}).get("median_ms") is not None]
     assert acq and max(acq) < 2000, acq
 
 
