@@ -138,8 +138,9 @@ class Renderer:
         self.background, self._background_tex, self._background_vcolor = None, None, False
         if mesh is None:
             return
-        self._vaos["background"] = self._upload(mesh)
         image = mesh_texture(mesh)
+        captured = image is not None or mesh_corner_colors(mesh) is not None
+        self._vaos["background"] = self._upload(mesh, lit=not captured)
         if image is not None:
             h, w = image.shape[:2]
             tex = self.ctx.texture((w, h), 3, np.ascontiguousarray(image[::-1]).tobytes())
@@ -148,18 +149,25 @@ class Renderer:
         self._background_vcolor = image is None and mesh_corner_colors(mesh) is not None
         self.background = mesh
 
-    def _upload(self, mesh: trimesh.Trimesh) -> moderngl.VertexArray:
+    def _upload(self, mesh: trimesh.Trimesh, lit: bool = True) -> moderngl.VertexArray:
+        """The mesh's faces unrolled into one vertex buffer (position, normal, uv, colour).
+        ``lit``: False for a mesh drawn as photographed, which needs no normals (on a captured
+        background of 400 000 triangles, trimesh's vertex normals were most of a 1.8 s upload)."""
         if len(mesh.faces) == 0:
             raise RenderError("cannot render an empty mesh")
         f = mesh.faces.reshape(-1)
-        pos = mesh.vertices[f]
-        nrm = mesh.vertex_normals[f]
+        # written column by column into float32: a captured background's buffer is 50 MB, and
+        # stacking it in float64 first held several times that at once
+        data = np.zeros((len(f), 11), "f4")
+        data[:, 0:3] = mesh.vertices[f]
+        if lit:
+            data[:, 3:6] = mesh.vertex_normals[f]
         uv = getattr(mesh.visual, "uv", None)
-        uv = np.zeros((len(f), 2)) if uv is None or len(uv) != len(mesh.vertices) else np.asarray(uv)[f]
+        if uv is not None and len(uv) == len(mesh.vertices):
+            data[:, 6:8] = np.asarray(uv)[f]
         rgb = mesh_corner_colors(mesh)
-        rgb = np.ones((len(f), 3)) if rgb is None else rgb
-        data = np.hstack([pos, nrm, uv, rgb]).astype("f4")
-        vbo = self.ctx.buffer(data.tobytes())
+        data[:, 8:11] = 1.0 if rgb is None else rgb
+        vbo = self.ctx.buffer(data)
         return self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 2f 3f", "in_pos", "in_normal", "in_uv",
                                                   "in_color")])
 
