@@ -132,16 +132,19 @@ def shipped():
     return cfg, clip, images, build_rig(cfg)
 
 
-@pytest.mark.parametrize("start", [74, 138])
+@pytest.mark.parametrize("start", [32, 74])
 def test_the_shipped_pipeline_replayed_keeps_the_tool_on_its_port(shipped, start):
     """The shipped config's stages (guided detection with the head model, the reconstruction with
     its ports and jaw model, the tracker) over the fake array's clip as it replays it (bouncing),
-    36 frame sets from frame set ``start``. Before the fix, from 138: at the 19th frame set the
-    pose model's windows gave two views' shaft points, one 97 px off, and every later pose went
-    through the left port (jaws 15-23 mm, shaft 54-73 deg off the truth, 68 frame sets, until the
-    tool was lost). From 74: the first whole pass's shaft points (two of four 150 px off) took
-    eq. 1-2 40 deg from the truth, beyond port_max_deg of both ports, and the track held that
-    direction: no port, jaws 13-22 mm, shaft 38-50 deg off, 36 frame sets."""
+    36 frame sets from frame set ``start``. Before the fix, from 32: at the 21st frame set the
+    pose model's windows in views 1 and 2 gave the only shaft points, one of them stray, and every
+    later pose went through the left port (jaws 8-26 mm, shaft 57-73 deg off the truth, 25 frame
+    sets, until the tool was lost); on the schedule before confirm_sets the same came from 138
+    (68 frame sets). From 74: a whole pass's stray shaft points turned eq. 1-2 tens of degrees,
+    and the new tool was born through the left port, or (on the schedule before confirm_sets)
+    beyond port_max_deg of both, its track then holding that direction (no port, jaws 13-22 mm,
+    shaft 38-50 deg off, 36 frame sets). The replay's schedule decides which frame set goes
+    wrong: a change to the detect stage may move these cases; the tests above hold the mechanism."""
     from drivers.fake import clip_frame
 
     from appliance.lab.eval_reconstruction import pose_errors, score_poses
