@@ -117,7 +117,8 @@ def run(model: Path, frames: int, config: str | None = None) -> list[dict]:
                        head_model=cfg.resolve(cfg.detector.head_model) if cfg.detector.head_model else None)
         # a negative full_every: staggered full passes (guided.py)
         stage = (GuidedStage(det, rig, abs(every), staggered=every < 0, max_windows=more[0] if more else 0,
-                             pose_every=more[1] if len(more) > 1 else 1, defer_full=len(more) > 2 and more[2])
+                             pose_every=more[1] if len(more) > 1 else 1, defer_full=len(more) > 2 and more[2],
+                             confirm_sets=cfg.reconstruct.confirm_sets)     # as the tracker below
                  if abs(every) > 1 else ModelStage(det))
         rec, tracker = Reconstructor.from_config(rig, cfg), Tracker.from_config(cfg)  # the config's ports, smoothing
         err, ms, tools, observe_ms = {"jaw_mm": [], "wrist_mm": [], "shaft_deg": []}, [], [], []

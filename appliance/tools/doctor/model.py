@@ -128,7 +128,8 @@ def _guided_ms(cfg: ApplianceConfig, det, rig, run: list, fps: float) -> tuple[l
     from appliance.detect.guided import GuidedStage
     from appliance.reconstruct.track import Tracker
 
-    g = GuidedStage.from_config(cfg.detector, det, rig, cfg.reconstruct.min_views)
+    g = GuidedStage.from_config(cfg.detector, det, rig, cfg.reconstruct.min_views,
+                                confirm_sets=cfg.reconstruct.confirm_sets)   # as build_detector
     rec, tracker = Reconstructor.from_config(rig, cfg), Tracker.from_config(cfg)
     order = list(range(len(run))) + list(range(len(run) - 2, -1, -1))
     times = []
