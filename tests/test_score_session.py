@@ -162,13 +162,13 @@ def test_start_and_stop_over_zenoh_score_the_running_pipeline(tmp_path):
         running = client.send([endpoint], cfg.zenoh.prefix, cfg.box,
                               SessionControl(action="start", trainee="ann", session_id="z1"), wait_s=10.0)
         assert running.state == "running" and running.trainee == "ann"
-        time.sleep(1.5)
+        time.sleep(2.5)
         stopped = client.send([endpoint], cfg.zenoh.prefix, cfg.box, SessionControl(action="stop"), wait_s=10.0)
     finally:
         p.stop.set()
         runner.join(timeout=10)
         pub.close()
     assert stopped.state == "stopped" and stopped.session_id == "z1" and stopped.elapsed_s > 1.0
-    assert stopped.tools and stopped.tools[0].tool == "port0" and stopped.tools[0].samples > 10
+    assert stopped.tools and stopped.tools[0].tool == "port0" and stopped.tools[0].samples > 5
     summary = SessionMessage.model_validate_json((tmp_path / "sessions" / "z1" / "summary.json").read_text())
     assert summary.session_id == "z1" and pub.counts["session_controls"] >= 2

@@ -27,8 +27,9 @@ class Score(Strict):
 
     cups: list[Cup] = Field([], description=(
         "the task's cups; empty: beans are picked up and dropped, never placed"))
-    grip_mm: float = Field(8.0, gt=0, le=50, description=(
-        "a bean whose centre is this near the jaw tips' midpoint is between the jaws"))
+    grip_mm: float = Field(12.0, gt=0, le=50, description=(
+        "a bean whose centre is this near the jaws (the segment from the wrist to the tips' "
+        "midpoint) is between them: half a jaw's length and half a bean"))
     grip_gap_mm: float = Field(8.0, gt=0, le=50, description=(
         "jaw tips this close together are closed on a bean (a bean is about 5 mm across)"))
     open_gap_mm: float = Field(10.0, gt=0, le=60, description=(
@@ -59,10 +60,11 @@ class Score(Strict):
         "above 50 mm/s)"))
     idle_min_s: float = Field(0.5, ge=0, le=60, description=(
         "idle only counts in spells at least this long, s"))
-    lowpass_hz: float = Field(6.0, gt=0, le=100, description=(
+    lowpass_hz: float = Field(3.0, gt=0, le=100, description=(
         "zero-phase low-pass (Butterworth, 2nd order, forward and back) on the tip paths before "
-        "path length, speed and jerk; above the tremor of a hand, below the tips' frame-to-frame "
-        "noise. Clipped below half the frame rate"))
+        "path length, speed and jerk: voluntary hand motion is almost all below 2 Hz (Riviere "
+        "1997), the tips' frame-to-frame noise is not; docs/results.md has 3 against 6 Hz. "
+        "Clipped below half the frame rate"))
     max_gap_s: float = Field(0.25, gt=0, le=10, description=(
         "samples of a tool further apart than this are a gap: no path length across it"))
     max_speed_mm_s: float = Field(1000.0, gt=0, description=(

@@ -208,7 +208,7 @@ class SessionEvent(_Msg):
     cup's wall, or lost out of view)."""
 
     t_s: float
-    kind: Literal["picked_up", "placed", "dropped"]
+    kind: Literal["picked_up", "placed", "dropped", "lost"]   # lost: let go out of view, outcome unseen
     tool: str
     bean: int                                 # the bean's track id when it was picked up
     position_mm: list[float] | None = None    # where it lay, was let go, or came to rest
@@ -267,6 +267,7 @@ class SessionMessage(_Msg):
     placements: int
     drops: int
     drops_out_of_view: int
+    lost: int = 0                             # let go out of the appliance's view: outcome not seen
     last_placement_s: float | None
     events: list[SessionEvent]
     tools: list[ToolMetrics]

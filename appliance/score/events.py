@@ -21,6 +21,9 @@ its radius at most) placed, elsewhere dropped out of view. A bean lying in a cup
 was let go is never the one that fell: only a bean track that the release did not find
 already lying there counts.
 
+A tool that goes out of view holding a bean and comes back with open jaws let it go out of
+sight: that transfer is *lost* (neither placed nor dropped; the instructor sees it).
+
 Plain data in and out: ``update(t_s, tools, beans)`` takes what one frame set saw and returns
 the events decided in it (``SessionEvent``; a placement is returned when it is decided,
 carrying the time the bean left the jaws).
@@ -35,6 +38,7 @@ from appliance.config.score import Score
 from appliance.publish.schema import SessionEvent
 
 CLOSED_BEFORE_S = 0.5    # a bean found between closed jaws was gripped when they closed, at most this before
+OPEN_FRAMES = 2          # open tips let go of the bean in this many frame sets in a row (one is a glitch)
 GRIP_LOST_S = 1.5        # a gripped bean out of sight this long, the jaws not gone with it, ends the grip
 
 
@@ -72,6 +76,7 @@ class _Hand:
     state: str = "free"                 # free | gripping | holding
     closed: bool = False                # the tips within grip_gap_mm now
     closed_s: float = 0.0               # when they last closed (start of this closed spell)
+    first_s: float | None = None        # when this tool was first seen
     closed_tip_mm: np.ndarray | None = None    # the tip then
     since_s: float = 0.0                # gripping: when the jaws closed on the bean
     bean: int = -1                      # the bean's track id
@@ -81,6 +86,9 @@ class _Hand:
     from_cup: int | None = None
     still_s: float = 0.0                # holding: when the tips were last closed on it
     away_s: float | None = None         # holding: since when the bean has been seen away from the jaws
+    open_n: int = 0                     # holding: frame sets in a row the tips have been open
+    seen_tool_s: float | None = None    # when the tool was last seen
+    tip_mm: np.ndarray | None = None    # where its tip was then
 
 
 @dataclass
@@ -109,6 +117,7 @@ class BeanTask:
         self.pending: list[_Pending] = []
         self.rest: dict[int, _Rest] = {}
         self.first_s: float | None = None
+        self.sighted: dict[int, tuple[np.ndarray, float]] = {}   # bean -> (where, when) last seen lying
 
     # -- helpers ---------------------------------------------------------------------------
     def cup_at(self, p: np.ndarray, margin_mm: float = 0.0) -> int | None:
@@ -156,6 +165,11 @@ class BeanTask:
         alive = {b.track_id for b in beans}
         for k in [k for k in self.rest if k not in alive]:
             del self.rest[k]
+        for b in fresh:
+            if self._at_rest(b, t_s):
+                self.sighted[b.track_id] = (b.position_mm.copy(), t_s)
+        for k in [k for k, (_, s) in self.sighted.items() if t_s - s > GRIP_LOST_S]:
+            del self.sighted[k]
         events: list[SessionEvent] = []
         for name, tool in tools.items():
             events += self._hand(name, self.hands.setdefault(name, _Hand()), tool, fresh, t_s)
@@ -168,10 +182,18 @@ class BeanTask:
     def _hand(self, name: str, hand: _Hand, tool: ToolSeen, fresh: list[BeanSeen], t_s: float) -> list[SessionEvent]:
         c = self.cfg
         tip = tool.tip_mm
+        away, hand.seen_tool_s, last_tip, hand.tip_mm = hand.seen_tool_s, t_s, hand.tip_mm, tip.copy()
+        if (hand.state == "holding" and away is not None and t_s - away > c.max_gap_s
+                and tool.gap_mm > c.open_gap_mm):
+            # out of view holding the bean, back without it: where it went was not seen
+            hand.state, hand.closed, hand.open_n = "free", False, 0
+            return [self._event("lost", away, name, hand.bean, last_tip, seen=False, confirmed_s=round(t_s, 3))]
         closed = tool.gap_mm <= c.grip_gap_mm if hand.state != "holding" else tool.gap_mm <= c.open_gap_mm
         if closed and not hand.closed:
             hand.closed_s, hand.closed_tip_mm = t_s, tip.copy()
         hand.closed = closed
+        if hand.first_s is None:
+            hand.first_s = t_s
         near = self._between(tool, fresh, c.grip_mm)
         if hand.state == "free":
             if near is not None and closed:
@@ -179,11 +201,25 @@ class BeanTask:
                 hand.lay_mm = near.position_mm.copy()
                 hand.seen_s, hand.bean_mm = t_s, near.position_mm.copy()
                 hand.from_cup = self.cup_at(near.position_mm) if self._at_rest(near, t_s) else None
+            elif closed and near is None:
+                # the jaws closed where a bean lay a moment ago and hide it now (most views see a
+                # bean under the jaws only until they close on it)
+                now = {b.track_id for b in fresh}
+                hid = [(tool.reach_mm(p), k, p, s) for k, (p, s) in self.sighted.items()
+                       if k not in now and tool.reach_mm(p) <= c.grip_mm]
+                if hid:
+                    _, k, p, s = min(hid, key=lambda h: h[0])
+                    hand.state, hand.bean, hand.since_s = "gripping", k, s
+                    hand.lay_mm, hand.seen_s, hand.bean_mm = p.copy(), s, p.copy()
+                    hand.from_cup = self.cup_at(p)
             return []
         if hand.state == "gripping":
             if not closed:
                 hand.state = "free"
                 return []
+            # the bean gripped, not another one that lies near the jaws too
+            near = next((b for b in fresh if b.track_id == hand.bean and tool.reach_mm(b.position_mm) <= c.grip_mm),
+                        None)
             if near is not None:
                 hand.bean, hand.seen_s, hand.bean_mm = near.track_id, t_s, near.position_mm.copy()
                 lifted = np.linalg.norm(near.position_mm - hand.lay_mm) >= c.lift_mm
@@ -205,8 +241,8 @@ class BeanTask:
             again = [p for p in self.pending if p.bean == hand.bean or (
                 hand.bean not in p.lying and np.linalg.norm((p.at_mm - hand.lay_mm)[:2]) <= c.fall_radius_mm)]
             self.pending = [p for p in self.pending if p not in again]
-            if hand.closed_s <= self.first_s or any(p.tool == name for p in again):
-                return []                           # in the jaws before the session started, or again
+            if hand.closed_s <= hand.first_s or any(p.tool == name for p in again):
+                return []       # in the jaws when the session started or the tool came into view; or again
             if hand.lay_mm[2] <= c.rest_max_z_mm:   # gripped where it lay
                 # when the jaws closed on it: a bean seen late between them (a detector that looks
                 # at beans only now and then) was gripped when they closed, up to CLOSED_BEFORE_S before
@@ -227,14 +263,15 @@ class BeanTask:
                                     for b in fresh)
         hand.away_s = (hand.away_s if hand.away_s is not None else t_s) if away else None
         slipped = hand.away_s is not None and t_s - hand.away_s >= c.rest_s
-        if not closed or slipped:
+        hand.open_n = 0 if closed else hand.open_n + 1
+        if hand.open_n >= OPEN_FRAMES or slipped:
             at = hand.bean_mm if hand.bean_mm is not None and t_s - hand.seen_s <= c.rest_s else tip
             lying = {b.track_id for b in fresh if b.track_id != hand.bean and self._at_rest(b, t_s)
                      and np.linalg.norm((b.position_mm - at)[:2]) <= c.fall_radius_mm}
             # opened: it went when the tips passed grip_gap_mm, not open_gap_mm (the hysteresis)
             went_s = hand.away_s if slipped else hand.still_s
             self.pending.append(_Pending(name, hand.bean, went_s, np.array(at, float), lying))
-            hand.state, hand.away_s = "free", None
+            hand.state, hand.away_s, hand.open_n = "free", None, 0
         return []
 
     def _settle(self, t_s: float, tools: dict[str, ToolSeen], fresh: list[BeanSeen]) -> list[SessionEvent]:

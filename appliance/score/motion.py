@@ -85,7 +85,7 @@ def lowpass(x: np.ndarray, dt_s: float, cutoff_hz: float) -> np.ndarray:
 
 
 def segments(t_s: np.ndarray, tip_mm: np.ndarray, axis: np.ndarray | None = None,
-             max_gap_s: float = 0.25, cutoff_hz: float = 6.0, dt_s: float | None = None,
+             max_gap_s: float = 0.25, cutoff_hz: float = 3.0, dt_s: float | None = None,
              max_speed_mm_s: float = np.inf) -> list[Segment]:
     """The gap-free segments of a path, resampled every dt_s (default the median interval)
     and low-passed."""

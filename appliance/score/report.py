@@ -23,7 +23,7 @@ from appliance.publish.schema import SessionMessage
 
 SUMMARY = "summary.json"
 COLOURS = ((0, 110, 230), (200, 120, 0), (40, 160, 40), (160, 40, 160))   # BGR, per tool
-PLACED, DROPPED, PICKED = (0, 150, 0), (0, 0, 210), (90, 90, 90)
+PLACED, DROPPED, PICKED, LOST = (0, 150, 0), (0, 0, 210), (90, 90, 90), (0, 160, 230)
 
 # rows of summary.csv: (field of ToolMetrics, label with unit)
 METRIC_ROWS = (
@@ -84,6 +84,7 @@ def write_csv(folder: Path, msg: SessionMessage) -> None:
         for label, value in (("trainee", msg.trainee), ("task", msg.task), ("started (UTC)", msg.started_utc),
                              ("session time (s)", msg.elapsed_s), ("beans placed", msg.beans_placed),
                              ("drops", msg.drops), ("drops out of view", msg.drops_out_of_view),
+                             ("let go out of view, not seen where", msg.lost),
                              ("last placement (s)", msg.last_placement_s),
                              ("low-pass (Hz)", msg.lowpass_hz)):
             w.writerow([label, "" if value is None else value])
@@ -159,6 +160,8 @@ def _panel(title: str, axes: tuple[int, int], segs: dict, msg: SessionMessage, c
             cv2.circle(img, q, 5, PLACED, -1 if e.seen else 2, cv2.LINE_AA)
         elif e.kind == "dropped":
             cv2.drawMarker(img, q, DROPPED, cv2.MARKER_TILTED_CROSS, 12, 2, cv2.LINE_AA)
+        elif e.kind == "lost":
+            cv2.drawMarker(img, q, LOST, cv2.MARKER_TRIANGLE_UP, 10, 2, cv2.LINE_AA)
         else:
             cv2.circle(img, q, 3, PICKED, 1, cv2.LINE_AA)
     bar = 50.0 * scale                       # a 50 mm scale bar
@@ -189,11 +192,14 @@ def draw_paths(msg: SessionMessage, segs: dict, cfg: Score) -> np.ndarray:
         x += 60 + cv2.getTextSize(label, font, small, 1)[0][0]
     x = 10                                             # the markers
     for kind, label in (("placed", "placed (ring: hidden in the cup, where let go)"),
-                        ("dropped", "dropped"), ("picked", "picked up (where it lay)")):
+                        ("dropped", "dropped"), ("lost", "let go out of view (last seen)"),
+                        ("picked", "picked up (where it lay)")):
         if kind == "placed":
             cv2.circle(head, (x + 6, 70), 5, PLACED, -1, cv2.LINE_AA)
         elif kind == "dropped":
             cv2.drawMarker(head, (x + 6, 70), DROPPED, cv2.MARKER_TILTED_CROSS, 12, 2, cv2.LINE_AA)
+        elif kind == "lost":
+            cv2.drawMarker(head, (x + 6, 70), LOST, cv2.MARKER_TRIANGLE_UP, 10, 2, cv2.LINE_AA)
         else:
             cv2.circle(head, (x + 6, 70), 3, PICKED, 1, cv2.LINE_AA)
         cv2.putText(head, label, (x + 16, 74), font, small, (0, 0, 0), 1, cv2.LINE_AA)
@@ -206,6 +212,7 @@ def format_summary(msg: SessionMessage) -> str:
     lines = [f"session {msg.session_id} ({msg.state}): trainee {msg.trainee or '-'}, task {msg.task}, "
              f"started {msg.started_utc}, {msg.elapsed_s:.1f} s",
              f"  beans placed {msg.beans_placed}, drops {msg.drops} ({msg.drops_out_of_view} out of view)"
+             + (f", {msg.lost} let go out of view" if msg.lost else "")
              + (f", last placement at {msg.last_placement_s:.1f} s" if msg.last_placement_s is not None else "")]
     if msg.tools:
         width = max(len(label) for _, label in METRIC_ROWS)

@@ -240,7 +240,7 @@ class Session:
             box=self.box, state=state, session_id=self.session_id, trainee=self.trainee, task=self.task,
             started_utc=self.started_utc, elapsed_s=round(self.elapsed_s, 3),
             beans_placed=len(placed) - out_of_cups, placements=len(placed), drops=len(drops),
-            drops_out_of_view=sum(1 for e in drops if not e.seen),
+            drops_out_of_view=sum(1 for e in drops if not e.seen), lost=sum(1 for e in events if e.kind == "lost"),
             last_placement_s=placed[-1].t_s if placed else None, events=events, tools=tools,
             bimanual=bim, lowpass_hz=self.cfg.lowpass_hz, summary_dir=summary_dir, note=note)
 
