@@ -6,6 +6,7 @@ import numpy as np
 
 import pytest
 
+from appliance.config import Reconstruct
 from appliance.lab.eval_reconstruction import evaluate, format_table
 
 
@@ -28,8 +29,9 @@ def test_exact_detections_give_exact_geometry(exact):
         assert row["wrist_median"] < 1e-6 and row["jaw_median"] < 1e-6 and row["bean_median"] < 1e-6
         assert row["shaft_deg_median"] < 1e-4 and row["shaft_port_deg_median"] < 1e-4
     for name, pub in exact["published"].items():
-        # the One-Euro filter lags a moving tool by a little; nothing else is off
-        assert pub["tool_poses"] >= 5, name
+        # a new tool is published from its confirm_sets-th frame set on (of the 6); the One-Euro
+        # filter lags a moving tool by a little; nothing else is off
+        assert pub["tool_poses"] >= 6 - (Reconstruct().confirm_sets - 1), name
         assert pub["wrist_median"] < 2.0 and pub["shaft_deg_median"] < 1.0, (name, pub)
     text = format_table(exact)
     assert text.splitlines()[0].startswith("Reconstruction on the simulator: oracle (noise 0.0 px)")

@@ -130,7 +130,10 @@ class Miner:
         self.conf = cfg.detector.conf_threshold
         self.gate_px = 2 * cfg.reconstruct.association_threshold_px
         self.reconstruct = Reconstructor.from_config(self.rig, cfg)
-        self.tracker = Tracker.from_config(cfg)
+        # every tool from the frame set it is born in: a confirmation delay (reconstruct.confirm_sets)
+        # keeps phantoms off the displays, but mining judges the model's views, the first ones too
+        self.tracker = Tracker.from_config(cfg.model_copy(update={
+            "reconstruct": cfg.reconstruct.model_copy(update={"confirm_sets": 1})}))
         self.sets: list[MinedSet] = []
         self._history: dict[int, list[tuple[int, np.ndarray]]] = defaultdict(list)
 
