@@ -43,9 +43,9 @@ def test_tools_are_named_by_port_and_a_track_crossing_over_keeps_them_apart():
         # track 2 is the left tool's, then (frame 40 on) passes to the right one's estimate
         b = tool((-i, 20, 30), 2, PORTS[1]) if i < 40 else tool((i, 0, 30), 2, PORTS[0])
         s.update(rec([a] if i >= 40 else [a, b]), t)
-    assert sorted(s.seen) == ["port0", "port1"]
-    assert len(s.seen["port0"]) == 60                 # the frames before its port was known too
-    assert len(s.seen["port1"]) == 40
+    assert s.paths.names() == ["port0", "port1"]
+    assert s.paths.count("port0") == 60               # the frames before its port was known too
+    assert s.paths.count("port1") == 40
     m = s.message()
     got = {t.tool: t for t in m.tools}
     assert abs(got["port0"].path_length_mm - 59.0) < 1.0 and abs(got["port1"].path_length_mm - 39.0) < 1.0
@@ -170,5 +170,20 @@ def test_start_and_stop_over_zenoh_score_the_running_pipeline(tmp_path):
         pub.close()
     assert stopped.state == "stopped" and stopped.session_id == "z1" and stopped.elapsed_s > 1.0
     assert stopped.tools and stopped.tools[0].tool == "port0" and stopped.tools[0].samples > 5
+    p.scorer.wait()
     summary = SessionMessage.model_validate_json((tmp_path / "sessions" / "z1" / "summary.json").read_text())
     assert summary.session_id == "z1" and pub.counts["session_controls"] >= 2
+
+
+def test_the_running_score_is_computed_off_the_loop_s_thread():
+    sc = SessionScorer(Score(publish_interval_s=0.2), "box0", PORTS, background=True)
+    sc.command(SessionControl(action="start", session_id="bg"))
+    got, t = [], 0.0
+    for i in range(200):
+        t = i / 30
+        got += sc.update(rec([tool((i, 0, 30), 1, PORTS[0])]), t)
+        time.sleep(0.002)
+    running = [m for m in got if m.state == "running"]
+    assert len(running) >= 20 and all(m.session_id == "bg" for m in running)
+    assert running[-1].elapsed_s > 5.0 and running[-1].tools[0].samples > 100
+    assert sc.stop().state == "stopped"

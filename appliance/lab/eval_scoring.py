@@ -105,7 +105,9 @@ def run_session(cfg: ApplianceConfig, seconds: float, fps: float, seed: int, sta
             p.detector.observe(done.rec)
     finally:
         src.close()
-    return p.scorer.stop(), clip, p.scorer.finished
+    stopped = p.scorer.stop()
+    p.scorer.wait()
+    return stopped, clip, p.scorer.finished
 
 
 def truth_events(cfg: ApplianceConfig, clip, seed: int) -> list[tuple[float, str, int, str]]:

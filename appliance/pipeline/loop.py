@@ -308,3 +308,4 @@ class Pipeline:
             last = self.scorer.stop()                         # a session still running: its summary
             if last is not None and self.publisher is not None:
                 self.publisher.publish_session(last)
+            self.scorer.wait(10.0)                            # ... on disk before the daemon exits

@@ -53,24 +53,16 @@ def runs(t_s: np.ndarray, seen: np.ndarray, max_gap_s: float, tip_mm: np.ndarray
          max_speed_mm_s: float = np.inf) -> list[slice]:
     """Slices of consecutive seen samples no further apart than max_gap_s (and, given tip_mm,
     no faster than max_speed_mm_s from one to the next: a jump is two tools, not a movement)."""
-    out, start = [], None
-    for i in range(len(t_s)):
-        if not seen[i]:
-            if start is not None:
-                out.append(slice(start, i))
-            start = None
-            continue
-        dt = t_s[i] - t_s[i - 1] if i else 0.0
-        jump = (start is not None and tip_mm is not None
-                and np.linalg.norm(tip_mm[i] - tip_mm[i - 1]) > max_speed_mm_s * dt)
-        if start is not None and (dt > max_gap_s or jump):
-            out.append(slice(start, i))
-            start = None
-        if start is None:
-            start = i
-    if start is not None:
-        out.append(slice(start, len(t_s)))
-    return out
+    idx = np.flatnonzero(seen)
+    if not len(idx):
+        return []
+    dt = np.diff(t_s[idx])
+    cut = (np.diff(idx) != 1) | (dt > max_gap_s)
+    if tip_mm is not None and np.isfinite(max_speed_mm_s):
+        cut |= np.linalg.norm(np.diff(tip_mm[idx], axis=0), axis=1) > max_speed_mm_s * dt
+    starts = idx[np.r_[True, cut]]
+    ends = idx[np.r_[cut, True]] + 1
+    return [slice(int(a), int(b)) for a, b in zip(starts, ends)]
 
 
 def lowpass(x: np.ndarray, dt_s: float, cutoff_hz: float) -> np.ndarray:

@@ -58,7 +58,7 @@ def write_summary(folder: Path, msg: SessionMessage, session, cfg: Score) -> Pat
     with open(folder / "tracks.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["t_s", "tool", "x_mm", "y_mm", "z_mm"])
-        for name in sorted(session.seen):
+        for name in session.paths.names():
             t, tip, _ = session.path(name)
             for ti, p in zip(t, tip):
                 w.writerow([f"{ti:.3f}", name, *(("", "", "") if not np.isfinite(p).all()

@@ -17,9 +17,12 @@ and are applied at the next frame set, so a session's times are frame-set times.
 from __future__ import annotations
 
 import collections
+import copy
 import datetime
 import logging
+import queue
 import re
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +43,67 @@ REACQUIRE_MM = 20.0       # ... and this near where it was lost,
 REACQUIRE_MM_S = 300.0    # ... plus what a hand moves in the time (a carry is 100-200 mm/s)
 
 
+class Paths:
+    """Every tool's samples on the session's frame-set clock, grown in place: t_s (N,), and per
+    tool tip_mm and axis (N, 3), NaN where the tool was not seen."""
+
+    def __init__(self, capacity: int = 1024):
+        self.n = 0
+        self._t = np.zeros(capacity)
+        self._tip: dict[str, np.ndarray] = {}
+        self._axis: dict[str, np.ndarray] = {}
+
+    def frame(self, t_s: float) -> int:
+        """Add a frame set at t_s; its index."""
+        if self.n == len(self._t):
+            grow = lambda a: np.concatenate([a, np.full((len(a),) + a.shape[1:], np.nan)])  # noqa: E731
+            self._t = grow(self._t)
+            self._tip = {k: grow(v) for k, v in self._tip.items()}
+            self._axis = {k: grow(v) for k, v in self._axis.items()}
+        self._t[self.n] = t_s
+        self.n += 1
+        return self.n - 1
+
+    def put(self, name: str, i: int, tip: np.ndarray, axis: np.ndarray) -> None:
+        if name not in self._tip:
+            self._tip[name] = np.full((len(self._t), 3), np.nan)
+            self._axis[name] = np.full((len(self._t), 3), np.nan)
+        self._tip[name][i], self._axis[name][i] = tip, axis
+
+    def merge(self, src: str, dst: str) -> None:
+        """src's samples into dst where dst has none; src goes."""
+        if src not in self._tip:
+            return
+        tip, axis = self._tip.pop(src), self._axis.pop(src)
+        if dst not in self._tip:
+            self._tip[dst], self._axis[dst] = tip, axis
+            return
+        empty = ~np.isfinite(self._tip[dst]).all(axis=1) & np.isfinite(tip).all(axis=1)
+        self._tip[dst][empty], self._axis[dst][empty] = tip[empty], axis[empty]
+
+    def names(self) -> list[str]:
+        return sorted(self._tip)
+
+    def view(self) -> Paths:
+        """The samples so far, as they are now: what is added later is not in it."""
+        v = Paths.__new__(Paths)
+        v.n, v._t, v._tip, v._axis = self.n, self._t, dict(self._tip), dict(self._axis)
+        return v
+
+    def count(self, name: str) -> int:
+        """Frame sets in which the tool was seen."""
+        return int(np.isfinite(self._tip[name][:self.n]).all(axis=1).sum()) if name in self._tip else 0
+
+    @property
+    def t_s(self) -> np.ndarray:
+        return self._t[:self.n]
+
+    def get(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if name not in self._tip:
+            return self.t_s, np.full((self.n, 3), np.nan), np.full((self.n, 3), np.nan)
+        return self.t_s, self._tip[name][:self.n], self._axis[name][:self.n]
+
+
 def _r(x, nd: int = 3):
     return None if x is None or not np.isfinite(x) else round(float(x), nd)
 
@@ -55,8 +119,7 @@ class Session:
         self.ports = np.asarray(ports, float).reshape(-1, 3)
         self.task_events = BeanTask(cfg)
         self.events: list[SessionEvent] = []
-        self.t: list[float] = []                               # session time of each frame set
-        self.seen: dict[str, dict[int, tuple[np.ndarray, np.ndarray]]] = {}   # tool -> frame -> (tip, axis)
+        self.paths = Paths()                                   # every tool's tip, frame set by frame set
         self._port_of_track: dict[int, int] = {}
         self._last: dict[str, tuple[float, np.ndarray]] = {}      # tool -> (s, tip) last seen
         self.elapsed_s = 0.0
@@ -78,10 +141,7 @@ class Session:
 
     def _merge(self, track_id: int, k: int) -> None:
         """The frames before a track's port was known (a tool coming in) are that port's too."""
-        early = self.seen.pop(f"track{track_id}", {})
-        into = self.seen.setdefault(f"port{k}", {})
-        for i, sample in early.items():
-            into.setdefault(i, sample)
+        self.paths.merge(f"track{track_id}", f"port{k}")
         hand = self.task_events.hands.pop(f"track{track_id}", None)
         if hand is not None:
             self.task_events.hands.setdefault(f"port{k}", hand)
@@ -105,8 +165,7 @@ class Session:
     def update(self, rec: Reconstruction, t_s: float) -> list[SessionEvent]:
         """Take one tracked frame set at time t_s (the clock the session started on, s)."""
         s = t_s - self.t0_s
-        i = len(self.t)
-        self.t.append(s)
+        i = self.paths.frame(s)
         self.elapsed_s = s
         now = []
         for tool in rec.tools:
@@ -129,13 +188,20 @@ class Session:
                 name = f"track{tool.track_id}"
             jaws = tool.keypoints_mm[[JAW_A, JAW_B]]
             tools[name] = ToolSeen(tip, tool.keypoints_mm[WRIST], float(np.linalg.norm(jaws[0] - jaws[1])))
-            self.seen.setdefault(name, {})[i] = (tip, np.asarray(tool.shaft_dir, float))
+            self.paths.put(name, i, tip, np.asarray(tool.shaft_dir, float))
             self._last[name] = (s, tip)
         beans = [BeanSeen(b.track_id, np.asarray(b.position_mm, float), b.held)
                  for b in rec.beans]
         new = self.task_events.update(s, tools, beans)
         self.events += new
         return new
+
+    def freeze(self) -> Session:
+        """A copy to score on another thread while this one goes on (the samples are shared, not
+        copied: what comes later is past the copy's end)."""
+        f = copy.copy(self)
+        f.paths, f.events = self.paths.view(), list(self.events)
+        return f
 
     def finish(self) -> list[SessionEvent]:
         new = self.task_events.finish(self.elapsed_s)
@@ -145,18 +211,13 @@ class Session:
     # -- scoring ---------------------------------------------------------------------------
     def path(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One tool's samples: t_s (N,), tip_mm (N, 3), axis (N, 3); NaN where not seen."""
-        t = np.asarray(self.t, float)
-        tip = np.full((len(t), 3), np.nan)
-        axis = np.full((len(t), 3), np.nan)
-        for i, (p, u) in self.seen.get(name, {}).items():
-            tip[i], axis[i] = p, u
-        return t, tip, axis
+        return self.paths.get(name)
 
     def segments(self, names=None) -> dict[str, list[motion.Segment]]:
         """Each tool's (or those named) gap-free, low-passed segments (motion.py)."""
-        dt = motion.frame_interval(np.asarray(self.t, float))
+        dt = motion.frame_interval(self.paths.t_s)
         out = {}
-        for name in sorted(self.seen if names is None else names):
+        for name in (self.paths.names() if names is None else names):
             t, tip, axis = self.path(name)
             out[name] = motion.segments(t, tip, axis, self.cfg.max_gap_s, self.cfg.lowpass_hz, dt,
                                         self.cfg.max_speed_mm_s)
@@ -215,7 +276,7 @@ class Session:
 
     def message(self, state: str = "running", summary_dir: str = "") -> SessionMessage:
         """The session's score so far."""
-        dt = motion.frame_interval(np.asarray(self.t, float))
+        dt = motion.frame_interval(self.paths.t_s)
         segs = self.segments()
         tools = [self.tool_metrics(n, s, dt) for n, s in segs.items()]
         acting = {e.tool for e in self.events}
@@ -256,9 +317,15 @@ class SessionScorer:
     """Sessions in the pipeline: ``command(msg)`` from any thread, ``update(rec, t_s)`` on the
     main thread after tracking, returning the SessionMessages to publish (none most frame
     sets; one once per ``publish_interval_s`` and at every event; a stopped one with the path
-    of its summary)."""
+    of its summary).
 
-    def __init__(self, cfg: Score, box: str, ports=(), state_dir: Path | None = None, write=None):
+    With ``background``, the running score is computed on a thread of its own and handed back
+    at a later update: it costs O(samples) (50 ms for two tools after 30 min at 30 fps,
+    docs/results.md), which the loop's frame budget cannot give once a second. The stopped
+    score is computed where stop() is called."""
+
+    def __init__(self, cfg: Score, box: str, ports=(), state_dir: Path | None = None, write=None,
+                 background: bool = False):
         self.cfg, self.box, self.ports = cfg, box, ports
         self.state_dir = state_dir
         self.write = write                      # write(session, message) -> folder, or None: no files
@@ -268,6 +335,12 @@ class SessionScorer:
         self._t_s: float | None = None
         self.last: SessionMessage | None = None
         self.finished: Session | None = None    # the session stopped last (its samples: the lab's)
+        self.background = background
+        self._jobs: queue.Queue = queue.Queue(maxsize=1)
+        self._scored: collections.deque[SessionMessage] = collections.deque()
+        self._worker: threading.Thread | None = None
+        self._due = False
+        self._writer: threading.Thread | None = None
 
     @classmethod
     def from_config(cls, cfg) -> SessionScorer:
@@ -276,7 +349,7 @@ class SessionScorer:
         from appliance.score import report
 
         return cls(cfg.score, cfg.box, cfg.reconstruct.ports, report.state_dir(cfg.score),
-                   report.write_summary)
+                   report.write_summary, background=True)
 
     def command(self, msg: SessionControl) -> None:
         """Start or stop (any thread): applied at the next frame set."""
@@ -295,10 +368,38 @@ class SessionScorer:
                         self.session.elapsed_s)
             return out + [self.stop()]
         if events or t_s - self._published_s >= self.cfg.publish_interval_s:
-            self._published_s = t_s
-            self.last = self.session.message("running")
-            out.append(self.last)
+            self._published_s, self._due = t_s, True
+        if self._due:
+            self._due = not self._score(self.session)
+        while self._scored:                     # scored on the worker: still this session's?
+            m = self._scored.popleft()
+            if m.session_id == self.session.session_id:
+                self.last = m
+                out.append(m)
         return out
+
+    def _score(self, session: Session) -> bool:
+        """Score the running session now, or hand a frozen copy to the worker; False if the
+        worker is still busy with the last one (try again next frame set)."""
+        if not self.background:
+            self._scored.append(session.message("running"))
+            return True
+        if self._worker is None:
+            self._worker = threading.Thread(target=self._work, name="score", daemon=True)
+            self._worker.start()
+        try:
+            self._jobs.put_nowait(session.freeze())
+        except queue.Full:
+            return False
+        return True
+
+    def _work(self) -> None:
+        while True:
+            snap = self._jobs.get()
+            try:
+                self._scored.append(snap.message("running"))
+            except Exception:               # a bad score must not end the worker
+                log.exception("session %s: the running score failed", snap.session_id)
 
     def _apply(self, msg: SessionControl, t_s: float) -> list[SessionMessage]:
         out = []
@@ -316,7 +417,8 @@ class SessionScorer:
         return out
 
     def stop(self) -> SessionMessage | None:
-        """Stop the running session: decide what is pending, score it, write its summary."""
+        """Stop the running session: decide what is pending, score it, write its summary (with
+        ``background``, on a thread: half a second for 30 min of two tools; ``wait()`` for it)."""
         s, self.session = self.session, None
         if s is None:
             return None
@@ -324,13 +426,29 @@ class SessionScorer:
         self.finished = s
         msg = s.message("stopped")
         if self.write is not None and self.state_dir is not None:
-            try:
-                folder = self.write(self.state_dir / "sessions" / s.session_id, msg, s, self.cfg)
-                msg = msg.model_copy(update={"summary_dir": str(folder)})
-            except OSError as exc:
-                msg = msg.model_copy(update={"note": f"summary not written: {exc}"})
-                log.error("session %s: summary not written to %s: %s", s.session_id, self.state_dir, exc)
+            folder = self.state_dir / "sessions" / s.session_id
+            msg = msg.model_copy(update={"summary_dir": str(folder)})
+            if self.background:
+                self.wait()
+                self._writer = threading.Thread(target=self._write, args=(folder, msg, s),
+                                                name="score-summary")      # not a daemon: finishes at exit
+                self._writer.start()
+            elif not self._write(folder, msg, s):
+                msg = msg.model_copy(update={"summary_dir": "", "note": f"summary not written to {folder}"})
         log.info("session %s stopped: %d placed, %d dropped, %.1f s", s.session_id, msg.beans_placed,
                  msg.drops, msg.elapsed_s)
         self.last = msg
         return msg
+
+    def _write(self, folder: Path, msg: SessionMessage, session: Session) -> bool:
+        try:
+            self.write(folder, msg, session, self.cfg)
+            return True
+        except OSError as exc:
+            log.error("session %s: summary not written to %s: %s", session.session_id, folder, exc)
+            return False
+
+    def wait(self, timeout_s: float | None = None) -> None:
+        """Until the last summary is on disk."""
+        if self._writer is not None:
+            self._writer.join(timeout_s)
