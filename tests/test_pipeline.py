@@ -91,6 +91,9 @@ def test_control_moves_a_viewpoint(cfg, clip):
     names = [vp.name for vp in p.novel.viewpoints]
     assert names == ["side", "top"]
     assert p.novel.viewpoints[0].eye == (100, -150, 90)
+    shown = p.status().viewpoints       # what the status queryable and stats say
+    assert shown["side"] == {"eye": [100.0, -150.0, 90.0], "target": [0.0, 0.0, 0.0], "fov_deg": 50.0}
+    assert shown["top"]["eye"] == [0.0, 0.0, 150.0]
 
 
 def test_guided_model_run_reports_its_passes(cfg, clip):

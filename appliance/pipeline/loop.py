@@ -238,7 +238,11 @@ class Pipeline:
     def status(self) -> StatsMessage:
         snap = self.stats.snapshot(self.cfg.box, self.detector.provider)
         controls = self.publisher.control_counts() if isinstance(self.publisher, Publisher) else {}
-        return StatsMessage(**snap, detector_passes=self.detector.counters(), controls=controls)
+        novel = self.novel
+        viewpoints = {vp.name: {"eye": list(vp.eye), "target": list(vp.target), "fov_deg": vp.fov_deg}
+                      for vp in (novel.viewpoints if novel is not None else self.cfg.render.viewpoints)}
+        return StatsMessage(**snap, detector_passes=self.detector.counters(), controls=controls,
+                            viewpoints=viewpoints)
 
     def _next_frameset(self):
         """The newest frame set; or, if it has waited so long that the next is due within

@@ -134,6 +134,9 @@ class StatsMessage(_Msg):
     missing_now: list[str] = []              # cameras missing from it
     no_views_s: float | None = None          # how long no view has come; None while views come
     sync: SyncReport | None = None           # per-camera skew, drift, interval jitter, drops
+    # the viewpoints rendered now, by name: eye and target (mm, rig frame), fov_deg; what a
+    # display's drag moved shows here once the daemon has applied it
+    viewpoints: dict[str, dict[str, list[float] | float]] = {}
 
 
 CONTROL_MAX_MM = 100_000.0      # no box is 100 m across; the daemon bounds eye and target far tighter
