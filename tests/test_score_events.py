@@ -111,3 +111,14 @@ def test_the_tracker_s_held_position_is_no_evidence():
         return tools, beans
     events, _ = run(script)
     assert kinds(events) == [("picked_up", "port0"), ("placed", "port0")]
+
+
+def test_a_tool_lost_holding_the_bean_and_back_open_is_a_lost_transfer():
+    def script(t):
+        tools, beans = transfer(t)
+        if 3.0 <= t < 3.6:                  # out of view over the cup until after it opened
+            return {}, []
+        return tools, beans
+    events, _ = run(script)
+    assert kinds(events) == [("picked_up", "port0"), ("lost", "port0")]
+    assert events[1].cup == 0 and not events[1].seen and abs(events[1].t_s - 2.97) < 0.05

@@ -187,7 +187,9 @@ class BeanTask:
                 and tool.gap_mm > c.open_gap_mm):
             # out of view holding the bean, back without it: where it went was not seen
             hand.state, hand.closed, hand.open_n = "free", False, 0
-            return [self._event("lost", away, name, hand.bean, last_tip, seen=False, confirmed_s=round(t_s, 3))]
+            # cup: the one it was last seen over, if any (for the instructor; not counted placed)
+            return [self._event("lost", away, name, hand.bean, last_tip, cup=self.cup_at(last_tip, c.rim_margin_mm),
+                                seen=False, confirmed_s=round(t_s, 3))]
         closed = tool.gap_mm <= c.grip_gap_mm if hand.state != "holding" else tool.gap_mm <= c.open_gap_mm
         if closed and not hand.closed:
             hand.closed_s, hand.closed_tip_mm = t_s, tip.copy()
