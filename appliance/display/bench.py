@@ -49,6 +49,28 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+class _Quiet:
+    """A text stream that swallows what the gateway prints (its address line)."""
+
+    def write(self, _):
+        pass
+
+    def flush(self):
+        pass
+
+
+def _serve_in_thread(gcfg, gw):
+    """The gateway served on a free loopback port from a thread of its own: (port, loop, stop, thread);
+    ``loop.call_soon_threadsafe(stop.set)`` ends it."""
+    port = _free_port()
+    loop = asyncio.new_event_loop()
+    stop = asyncio.Event()
+    th = threading.Thread(target=loop.run_until_complete, daemon=True,
+                          args=(serve(gcfg, gw, "127.0.0.1", port, out=_Quiet(), stop=stop),))
+    th.start()
+    return port, loop, stop, th
+
+
 def _pct(values: list[float], q: float) -> float | None:
     if not values:
         return None
@@ -257,19 +279,7 @@ def bench(transports: tuple[str, ...] = ("ws", "mjpeg"), duration: float = 10.0,
         app.router.add_get("/bench/mjpeg", mjpeg.handle)
         return app
     gw.app = app_with_mjpeg
-    port = _free_port()
-    loop = asyncio.new_event_loop()
-    stop = asyncio.Event()
-
-    class Quiet:
-        def write(self, _):
-            pass
-
-        def flush(self):
-            pass
-    th = threading.Thread(target=loop.run_until_complete, daemon=True,
-                          args=(serve(gcfg, gw, "127.0.0.1", port, out=Quiet(), stop=stop),))
-    th.start()
+    port, loop, stop, th = _serve_in_thread(gcfg, gw)
     driver = _browser(str(Path(tmp) / "chromium"))
     names = ["side", *[f"cam{i}" for i in range(1, views)]][:views]
     mono_to_wall = time.time() - time.monotonic()
@@ -355,19 +365,7 @@ def bench_daemon(config: Path, duration: float = 15.0, warmup: float = 3.0, log=
     gw = gateway_for(gcfg, env={})
     rec, stats = Recorder(), StatsLog()
     gw.hub.listeners.update((rec, stats))
-    port = _free_port()
-    loop = asyncio.new_event_loop()
-    stop = asyncio.Event()
-
-    class Quiet:
-        def write(self, _):
-            pass
-
-        def flush(self):
-            pass
-    th = threading.Thread(target=loop.run_until_complete, daemon=True,
-                          args=(serve(gcfg, gw, "127.0.0.1", port, out=Quiet(), stop=stop),))
-    th.start()
+    port, loop, stop, th = _serve_in_thread(gcfg, gw)
     driver = None
     rows = []
     try:
