@@ -14,13 +14,13 @@ against pycocotools.
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from appliance.lab.labels_io import DatasetError, Label, LabelledImage, check, check_image_file, unique_names
+from appliance.lab.labels_io import (DatasetError, Label, LabelledImage, check, check_image_file, export_images,
+                                     unique_names)
 from appliance.skeleton import BEAN, CLASSES, GRASPER, KEYPOINTS, MARKER
 
 # 1-based keypoint pairs drawn as the grasper's skeleton in a labelling tool
@@ -235,12 +235,7 @@ def coco_document(items: list[LabelledImage], file_names: list[str] | None = Non
 
 def export_coco(items: list[LabelledImage], out: Path) -> Path:
     """``out``/annotations.json and the images in ``out``/images/; returns the JSON's path."""
-    out = Path(out)
-    (out / "images").mkdir(parents=True, exist_ok=True)
-    for it in items:
-        dst = out / "images" / it.name
-        if dst.resolve() != Path(it.path).resolve():
-            shutil.copyfile(it.path, dst)
+    out = export_images(items, out)
     path = out / "annotations.json"
     path.write_text(json.dumps(coco_document(items)))
     return path

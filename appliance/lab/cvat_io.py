@@ -20,7 +20,6 @@ background, as CVAT writes it.
 """
 from __future__ import annotations
 
-import shutil
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -28,7 +27,8 @@ import cv2
 import numpy as np
 
 from appliance.lab.dataset import head_box
-from appliance.lab.labels_io import DatasetError, Label, LabelledImage, check, check_image_file, unique_names
+from appliance.lab.labels_io import (DatasetError, Label, LabelledImage, check, check_image_file, export_images,
+                                     unique_names)
 from appliance.skeleton import BEAN, CLASSES, GRASPER, KEYPOINTS, MARKER
 
 SHAPES = ("box", "skeleton", "points", "mask", "polygon")
@@ -260,12 +260,7 @@ def _mask_element(parent: ET.Element, mask: np.ndarray, attrs: dict) -> None:
 
 def export_cvat(items: list[LabelledImage], out: Path) -> Path:
     """``out``/annotations.xml and the images in ``out``/images/ (CVAT's own export layout)."""
-    out = Path(out)
-    (out / "images").mkdir(parents=True, exist_ok=True)
-    for it in items:
-        dst = out / "images" / it.name
-        if dst.resolve() != Path(it.path).resolve():
-            shutil.copyfile(it.path, dst)
+    out = export_images(items, out)
     path = out / "annotations.xml"
     cvat_document(items).write(path, encoding="utf-8", xml_declaration=True)
     return path

@@ -205,8 +205,7 @@ def write_split(items: list[LabelledImage], data: Path, split: str = "train",
         if not overwrite and (dst.exists() or any(dirs["images"].glob(f"{stem}.*"))):
             raise DatasetError(f"{data}: {it.name} is already in split {split!r}; import into another "
                                "folder or split, or pass --overwrite")
-        if dst.resolve() != Path(it.path).resolve():
-            shutil.copyfile(it.path, dst)
+        copy_image(it, dst)
         insts = [Instance(lab.cls, lab.box, lab.keypoints) for lab in it.labels]
         lines = label_lines(insts, it.width, it.height)
         (dirs["labels"] / f"{stem}.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
@@ -412,3 +411,18 @@ def read_data_yaml(path: Path) -> dict:
 def export_yolo(items: list[LabelledImage], out: Path, split: str) -> dict:
     """Our layout is an Ultralytics pose folder: the images, labels and masks of ``split``."""
     return write_split(items, out, split, overwrite=True)
+
+
+def copy_image(item: LabelledImage, dst: Path) -> None:
+    """``item``'s image file to ``dst``, unless it is that file already."""
+    if Path(dst).resolve() != Path(item.path).resolve():
+        shutil.copyfile(item.path, dst)
+
+
+def export_images(items: list[LabelledImage], out: Path) -> Path:
+    """The images of ``items`` into ``out``/images/ (the layout COCO and CVAT exports share); ``out``."""
+    out = Path(out)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    for it in items:
+        copy_image(it, out / "images" / it.name)
+    return out
