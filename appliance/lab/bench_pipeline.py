@@ -110,6 +110,18 @@ print(json.dumps(got), flush=True)
 """
 
 
+def _bench_config(config: Path, detector: str, fps: float | None, more=lambda cfg: {}):
+    """``config`` as a bench runs it: the oracle for ``detector = "oracle"``, the fake array at
+    ``fps`` if given, and the sections ``more(cfg)`` returns."""
+    cfg = load_config(config)
+    upd = more(cfg)
+    if detector == "oracle":
+        upd["detector"] = cfg.detector.model_copy(update={"type": "oracle"})
+    if fps:
+        upd["source"] = cfg.source.model_copy(update={"fake": cfg.source.fake.model_copy(update={"fps": fps})})
+    return cfg.model_copy(update=upd)
+
+
 def bench_one(config: Path, duration_s: float, detector: str, fps: float | None) -> dict:
     from appliance.service.daemon import limit_malloc_arenas
     from appliance.pipeline.loop import Pipeline
@@ -117,15 +129,10 @@ def bench_one(config: Path, duration_s: float, detector: str, fps: float | None)
     from appliance.sim.clip import render_clip
 
     limit_malloc_arenas()      # as `appliance run` does
-    cfg = load_config(config)
     port = _free_port()
-    upd = {"zenoh": cfg.zenoh.model_copy(update={"listen": [f"tcp/127.0.0.1:{port}"], "connect": []}),
-           "render": cfg.render.model_copy(update={"viewpoints": cfg.render.viewpoints[:1]})}
-    if detector == "oracle":
-        upd["detector"] = cfg.detector.model_copy(update={"type": "oracle"})
-    if fps:
-        upd["source"] = cfg.source.model_copy(update={"fake": cfg.source.fake.model_copy(update={"fps": fps})})
-    cfg = cfg.model_copy(update=upd)
+    cfg = _bench_config(config, detector, fps, lambda c: {
+        "zenoh": c.zenoh.model_copy(update={"listen": [f"tcp/127.0.0.1:{port}"], "connect": []}),
+        "render": c.render.model_copy(update={"viewpoints": c.render.viewpoints[:1]})})
     clip = render_clip(cfg)
     pipe = Pipeline(cfg, clip=clip)
     pub = Publisher(cfg.zenoh, cfg.box, status=pipe.status, on_control=pipe.on_control)
@@ -197,13 +204,7 @@ def bench_naive_one(config: Path, duration_s: float, detector: str, fps: float |
     from appliance.sim.clip import render_clip
 
     limit_malloc_arenas()
-    cfg = load_config(config)
-    upd = {}
-    if detector == "oracle":
-        upd["detector"] = cfg.detector.model_copy(update={"type": "oracle"})
-    if fps:
-        upd["source"] = cfg.source.model_copy(update={"fake": cfg.source.fake.model_copy(update={"fps": fps})})
-    cfg = cfg.model_copy(update=upd)
+    cfg = _bench_config(config, detector, fps)     # every viewpoint: the naive loop renders them all
     clip = render_clip(cfg)
     err = pose_errors()
     bounce = cfg.source.fake.replay == "bounce"
