@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import logging
-import socket
 import threading
 import time
 
@@ -28,6 +27,7 @@ from appliance.publish.schema import ControlMessage
 from appliance.reconstruct.reconstructor import Reconstruction
 from appliance.render.novel import NovelViews
 from appliance.sim.clip import render_clip
+from loopback import free_port, wait_until
 
 BAD = {   # raw JSON, as a display (or an attacker) would send it
     "nan": '{"name": "side", "eye": [NaN, 0, 0]}',
@@ -46,21 +46,6 @@ BAD = {   # raw JSON, as a display (or an attacker) would send it
     "string eye": '{"name": "side", "eye": ["0", "0", "x"]}',
     "two coordinates": '{"name": "side", "eye": [0, 0]}',
 }
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(pred, timeout: float = 3.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
 
 
 @pytest.mark.parametrize("case", sorted(BAD))

@@ -8,14 +8,9 @@ import time
 from pathlib import Path
 
 import pytest
+from loopback import free_port as _port
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture

@@ -11,7 +11,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -30,6 +29,7 @@ from selenium.webdriver.common.by import By  # noqa: E402
 from appliance.config.models import Zenoh  # noqa: E402
 from appliance.publish.publisher import open_session  # noqa: E402
 from appliance.publish.schema import ControlMessage  # noqa: E402
+from loopback import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 APPLIANCE = Path(sys.executable).with_name("appliance")
@@ -39,12 +39,6 @@ OPERATOR = "operator-token-1"
 
 pytestmark = pytest.mark.skipif(not (CHROMIUM and CHROMEDRIVER),
                                 reason="needs Debian's chromium and chromium-driver (apt)")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_for(pred, timeout: float, step: float = 0.05):

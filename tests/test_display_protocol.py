@@ -8,7 +8,6 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-import socket
 import threading
 import time
 
@@ -25,15 +24,10 @@ from appliance.display.protocol import (MAX_MESSAGE_BYTES, Ack, Orbit as OrbitMs
 from appliance.display.synthetic import SyntheticBox
 from appliance.errors import ConfigError
 from appliance.publish.schema import PoseMessage, ToolPose
+from loopback import free_port
 
 PREFIX = "easyvis-dp"
 OPERATOR_TOKEN = "operator-token-2"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 # -- messages --------------------------------------------------------------------------------

@@ -17,15 +17,10 @@ from appliance.tools import doctor
 from appliance.cli import main
 from appliance.config import load_config
 from appliance.tools.doctor import FAIL, PASS, SKIP, WARN, diagnose, exit_code
+from loopback import free_port
 
 FRAMES = "10"
 CAMERA_LINES = ("cameras", "frames", "exposure", "sync")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def write_config(tmp_path: Path, extra: str = "", detector: str = 'type = "oracle"',

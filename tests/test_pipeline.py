@@ -1,6 +1,5 @@
 """The loop on the fake array with the oracle detector: it keeps its rate and says
 what happened when views stop, detections vanish or a display sends nonsense."""
-import socket
 import sys
 import time
 
@@ -13,12 +12,7 @@ from appliance.pipeline.loop import Pipeline
 from appliance.sim.clip import render_clip
 from appliance.publish.schema import ControlMessage
 from appliance.pipeline.stats import Degrader
-
-
-def _port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from loopback import free_port as _port
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,6 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import socket
 import statistics
 import threading
 import time
@@ -21,25 +20,16 @@ from appliance.publish.schema import (BeanPose, ControlMessage, FrameMeta, PoseM
                               ToolPose)
 from appliance.cli.tools import register_watch as register
 from appliance.tools.watch import parse_control, same_host, watch
+from loopback import free_port, wait_until as _wait_until
+
+
+def wait_until(pred, timeout: float = 2.0) -> bool:
+    return _wait_until(pred, timeout, step=0.005)
+
 
 PREFIX = "easyvis-test"
 BOX = "box7"
 BASE = f"{PREFIX}/{BOX}"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(pred, timeout: float = 2.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return pred()
 
 
 @pytest.fixture

@@ -6,7 +6,6 @@ import os
 import re
 import resource
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -21,14 +20,9 @@ from appliance.config import load_config
 from appliance.tomlfile import dumps_toml
 from appliance.tools.record import record, replay_config
 from drivers.replay import ReplaySource, load_recording
+from loopback import free_port
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture

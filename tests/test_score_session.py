@@ -2,7 +2,6 @@
 reads them, and start/stop over Zenoh against the running pipeline."""
 import csv
 import json
-import socket
 import threading
 import time
 
@@ -17,6 +16,7 @@ from appliance.publish.schema import SessionControl, SessionMessage
 from appliance.reconstruct.reconstructor import BeanEstimate, Reconstruction, ToolEstimate
 from appliance.score import report
 from appliance.score.session import Session, SessionScorer
+from loopback import free_port as _port
 
 PORTS = [(105.0, -70.0, 160.0), (-105.0, -70.0, 160.0)]
 CFG = Score(cups=[Cup(center_mm=(55.0, 30.0, 0.0))])
@@ -135,12 +135,6 @@ def test_scorer_start_stop_and_the_same_start_again(tmp_path):
     assert out[0].summary_dir == str(tmp_path / "sessions" / "a1") and written == [tmp_path / "sessions" / "a1"]
     sc.command(SessionControl(action="stop"))
     assert sc.update(rec([]), 3.0)[0].state == "stopped" and sc.session is None
-
-
-def _port():
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def test_start_and_stop_over_zenoh_score_the_running_pipeline(tmp_path):

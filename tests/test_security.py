@@ -8,7 +8,6 @@ import json
 import logging
 import os
 import shutil
-import socket
 import subprocess
 import threading
 import time
@@ -26,6 +25,7 @@ from appliance.publish.publisher import Publisher, open_session, zenoh_config
 from appliance.publish.schema import ControlMessage, FrameMeta, PoseMessage
 from appliance.publish.security import describe, exposure, is_loopback
 from appliance.tools.watch import watch
+from loopback import free_port, wait_until
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl CLI")
 
@@ -33,21 +33,6 @@ PREFIX = "easyvis-sec"
 BOX = "box0"
 BASE = f"{PREFIX}/{BOX}"
 GUIDE = "(README: Securing the operating-room network)"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(pred, timeout: float = 3.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
 
 
 def _openssl(*args: str, cwd: Path) -> None:

@@ -3,7 +3,6 @@ figures in the live stats and the status message, the same figures in doctor's s
 and a skew or drift over the tolerance as a warning in the journal and in STATUS=."""
 from __future__ import annotations
 
-import socket
 
 import numpy as np
 import pytest
@@ -16,6 +15,7 @@ from appliance.publish.schema import StatsMessage
 from appliance.service.daemon import SyncLog, status_line
 from drivers.source import Frame
 from drivers.sync import HardwareSync, SoftwareSync, make_frameset
+from loopback import free_port as _port
 
 MS = 1_000_000
 CAMS = ("cam0", "cam1", "cam2")
@@ -124,12 +124,6 @@ def test_a_sync_warning_is_in_status_and_the_journal(caplog):
     assert caplog.messages == ["sync: cam2 skew +6.00 ms is over the 4.0 ms tolerance"] * 2 + [
         "sync: camera cam2 back within the tolerance (skew)"]
     assert [r.levelname for r in caplog.records] == ["WARNING", "WARNING", "INFO"]
-
-
-def _port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_the_running_loop_reports_a_late_camera():
