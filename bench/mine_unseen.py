@@ -32,7 +32,7 @@ from appliance.lab import mine as mining  # noqa: E402
 from appliance.lab import prelabel  # noqa: E402
 from appliance.lab.exchange import read_any  # noqa: E402
 from appliance.lab.machine import machine  # noqa: E402
-from appliance.lab.mine_truth import score_flags, score_prelabels, view_errors  # noqa: E402
+from appliance.lab.mine_truth import model_recall, score_flags, score_prelabels  # noqa: E402
 from appliance.sim.clip import render_clip  # noqa: E402
 from appliance.sim.effects import UNSEEN_EFFECTS, UNSEEN_LOOK, UNSEEN_SHAFT_LOOK  # noqa: E402
 from appliance.tools.record import record  # noqa: E402
@@ -76,21 +76,12 @@ def main() -> int:
     back = read_any("coco", out / "mined" / "annotations.json")
     back_cvat = read_any("cvat", out / "mined" / "annotations.xml")
 
-    found = {"grasper_heads": 0, "missed": 0, "beans": 0, "missed_beans": 0}
-    for m, truth in zip(miner.sets, truths):
-        for v in range(len(miner.rig)):
-            e = view_errors(m.detections[v], truth, v)
-            found["missed"] += e.count("missed_grasper")
-            found["missed_beans"] += e.count("missed_bean")
-            found["grasper_heads"] += int(((truth.visibility[v][:, :3] == 2).sum(1) >= 2).sum())
-            found["beans"] += int((truth.bean_visibility[v] == 2).sum())
     report = {
         "command": " ".join(["bench/mine_unseen.py", *sys.argv[1:]]),
         "commit": subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
                                  capture_output=True, text=True).stdout.strip(),
         "machine": machine(), "look": args.look, "frame_sets": len(miner.sets), "mine_seconds": round(mine_s, 1),
-        "model": {"grasper_head_recall": 1 - found["missed"] / max(1, found["grasper_heads"]),
-                  "bean_recall": 1 - found["missed_beans"] / max(1, found["beans"]), **found},
+        "model": model_recall(miner, truths),
         "flags": miner.counts(), "truth": score_flags(miner, truths, chosen),
         "prelabels": score_prelabels(miner, truths, chosen),
         "prelabels_every_flagged_view": score_prelabels(miner, truths, [m for m in miner.sets if m.flags]),

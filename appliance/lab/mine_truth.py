@@ -152,3 +152,22 @@ def score_prelabels(miner: Miner, truths: list[GroundTruth], chosen: list[MinedS
             "grasper_p90_px": float(np.percentile(grasper, 90)) if grasper else float("nan"),
             **{f"{k}_median_px": med(v) for k, v in errs.items()}, "beans": len(errs["bean"]),
             "fewer_views": fewer}
+
+
+def model_recall(miner: Miner, truths: list[GroundTruth]) -> dict:
+    """What the model alone found over every view of every mined frame set: true grasper heads
+    (two or more of jaws and wrist visible) and visible beans, and the views' phantoms."""
+    n = {"grasper_heads": 0, "missed": 0, "beans": 0, "missed_beans": 0, "phantom_graspers": 0,
+         "phantom_beans": 0, "misplaced": 0}
+    for m, truth in zip(miner.sets, truths):
+        for v in range(len(miner.rig)):
+            e = view_errors(m.detections[v], truth, v)
+            n["missed"] += e.count("missed_grasper")
+            n["missed_beans"] += e.count("missed_bean")
+            n["phantom_graspers"] += e.count("phantom_grasper")
+            n["phantom_beans"] += e.count("phantom_bean")
+            n["misplaced"] += e.count("misplaced_grasper")
+            n["grasper_heads"] += int(((truth.visibility[v][:, :3] == VISIBLE).sum(1) >= 2).sum())
+            n["beans"] += int((truth.bean_visibility[v] == VISIBLE).sum())
+    return {"grasper_head_recall": 1 - n["missed"] / max(1, n["grasper_heads"]),
+            "bean_recall": 1 - n["missed_beans"] / max(1, n["beans"]), **n}

@@ -2,8 +2,9 @@
 
 Everything stays inside the run folder: Ultralytics' settings dir, a local font
 (its dataset check would download Arial otherwise), matplotlib's cache. No
-pretrained weights: the model is built from a YAML with our own scale and
-trained from scratch on the synthetic dataset. ``resume`` continues from the
+hub weights: the model is built from a YAML with our own scale and
+trained from scratch on the synthetic dataset, or fine-tuned from the COCO-pretrained
+checkpoint of ``pretrained.py``. ``resume`` continues from the
 run's ``last.pt``.
 """
 from __future__ import annotations
@@ -108,10 +109,13 @@ def model_yaml(run: Path, scale: str) -> Path:
 
 def train(data: Path, run: Path, hours: float = 1.5, epochs: int = 100, imgsz: int = 320,
           batch: int = 16, scale: str = "t", workers: int = 2, seed: int = 0,
-          init: Path | None = None, lr0: float | None = None, kpt_channels: int = 0) -> Path:
+          init: Path | None = None, lr0: float | None = None, kpt_channels: int = 0,
+          fraction: float = 1.0) -> Path:
     """Train (or resume) and return the best checkpoint. ``init``: start from these
-    weights (a second, fine-tuning stage) instead of the model YAML. ``kpt_channels``: a
-    keypoint branch this wide (widen_keypoint_head), 0 for Ultralytics' own."""
+    weights (a fine-tuning stage, or COCO-pretrained ones whose head Ultralytics re-makes for
+    our classes and keypoints) instead of the model YAML. ``kpt_channels``: a keypoint branch
+    this wide (widen_keypoint_head), 0 for Ultralytics' own. ``fraction``: train on the first
+    share of the (shuffled at synthesis) training images."""
     data, run = Path(data).resolve(), Path(run).resolve()
     run.mkdir(parents=True, exist_ok=True)
     _offline_env(run)  # before the import: Ultralytics reads its settings dir at import
@@ -121,6 +125,8 @@ def train(data: Path, run: Path, hours: float = 1.5, epochs: int = 100, imgsz: i
         raise ApplianceError("appliance train needs the training extra: run "
                              "`deploy/bootstrap.sh --train` (it makes .venv-train) and use "
                              ".venv-train/bin/appliance train") from None
+    if not 0 < fraction <= 1:
+        raise ApplianceError(f"--fraction {fraction}: give a share of the training images in (0, 1]")
     if not (data / "data.yaml").exists():
         raise ApplianceError(f"{data}: no data.yaml; make the dataset with "
                              f"`appliance dataset synth --out {data}`")
@@ -138,13 +144,25 @@ def train(data: Path, run: Path, hours: float = 1.5, epochs: int = 100, imgsz: i
         # Ultralytics' optimizer "auto" ignores lr0 (it picks MuSGD at 0.01 for runs this
         # long), so a given lr0 names that same optimizer explicitly for it to take effect.
         extra = {} if lr0 is None else {"lr0": lr0, "optimizer": "MuSGD", "warmup_epochs": 0}
+        if init and finetune_from_coco(Path(init)):
+            # A COCO start fine-tunes: "auto" would pick MuSGD at 0.01 for a 100-epoch
+            # nominal run and warm up for 3 epochs, more than a CPU budget of a few epochs holds.
+            extra = {"optimizer": "AdamW", "lr0": lr0 or 0.002, "warmup_epochs": 0.2}
         model.train(data=str(data / "data.yaml"), epochs=epochs, time=hours or None, imgsz=imgsz,
                     batch=batch, workers=workers, device="cpu", project=str(run), name="train",
                     exist_ok=True, plots=False, amp=False, seed=seed, deterministic=False,
-                    cache="ram", patience=1000, verbose=True, **extra)
+                    cache="ram", patience=1000, verbose=True, fraction=fraction, **extra)
     best = run / "train" / "weights" / "best.pt"
     (run / "train_time.json").write_text(json.dumps({"seconds": time.time() - t0}))
     return best
+
+
+def finetune_from_coco(init: Path) -> bool:
+    """Whether ``init`` is one of the pinned COCO-pretrained checkpoints (by content)."""
+    from appliance.lab.pretrained import NAMES
+
+    return Path(init).stat().st_size in {c.size for c in NAMES.values()} and \
+        sha256(Path(init)) in {c.sha256 for c in NAMES.values()}
 
 
 def _dfl_softmax_on_bins(self, x):
