@@ -170,3 +170,22 @@ def test_synth_labels_have_ordered_jaws(ds):
                 n += 1
     assert n >= 3
     assert order_labels(out)["swapped"] == 0      # already ordered: nothing to rewrite
+
+
+def test_augment_choices_keep_the_scenes(ds, tmp_path):
+    """M1 (no substitution) and M4 hold the same scenes and labels; only M4's pixels differ,
+    and only where a substitution was drawn."""
+    from appliance.lab.dataset import AUGMENTS
+
+    both, _ = ds
+    none = tmp_path / "none"
+    synth(none, images=10, seed=3, val_images=5, augment_p=AUGMENTS["none"], progress=None)
+    names = sorted(p.name for p in (both / "labels" / "train").glob("*.txt"))
+    assert names == sorted(p.name for p in (none / "labels" / "train").glob("*.txt"))
+    assert all((both / "labels" / "train" / n).read_text() == (none / "labels" / "train" / n).read_text()
+               for n in names)
+    differ = [n for n in names
+              if not np.array_equal(cv2.imread(str(both / "images" / "train" / n.replace(".txt", ".jpg"))),
+                                    cv2.imread(str(none / "images" / "train" / n.replace(".txt", ".jpg"))))]
+    assert 0 < len(differ) < len(names)
+    assert '"marker": 0.0' in (none / "dataset.json").read_text()

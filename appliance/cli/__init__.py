@@ -170,7 +170,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--epochs", type=int, default=100)
     t.add_argument("--imgsz", type=int, default=320)
     t.add_argument("--batch", type=int, default=16)
-    t.add_argument("--scale", choices=["t", "n"], default="t")
+    t.add_argument("--scale", choices=["t", "n"], default="t",
+                   help="model width; with --init pretrained, n fine-tunes the COCO checkpoint as it is and t "
+                        "starts a YOLO11 of width 0.125 from its leading channels (weight selection)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--export", default="", help="also export best.pt to this ONNX path")
     t.add_argument("--init", default="", help="start from these weights (a .pt), or \"pretrained\" for "

@@ -11,7 +11,10 @@ from appliance.errors import ApplianceError
 def cmd_dataset_synth(args) -> int:
     from appliance.lab.dataset import synth
 
-    counts = synth(Path(args.out), args.images, seed=args.seed, val_images=args.val_images)
+    from appliance.lab.dataset import AUGMENTS
+
+    counts = synth(Path(args.out), args.images, seed=args.seed, val_images=args.val_images,
+                   augment_p=AUGMENTS[args.augment])
     print(f"wrote {args.out}: {counts}")
     return 0
 
@@ -117,6 +120,9 @@ def register(sub) -> None:
     ds.add_argument("--images", type=int, default=3000)
     ds.add_argument("--val-images", type=int, default=300)
     ds.add_argument("--seed", type=int, default=0)
+    ds.add_argument("--augment", choices=["none", "marker", "background", "both"], default="both",
+                    help="substitution on the training images: the paper's M1 (none) to M4 (both, the default); "
+                         "the scenes are the same for every choice, and S1-S4 too")
     ds.set_defaults(func=cmd_dataset_synth)
     dr = dsub.add_parser("relabel", help="rewrite grasper boxes as head boxes (datasets made before they were)")
     dr.add_argument("--src", required=True)

@@ -270,9 +270,18 @@ def jittered_rig(rng: np.random.Generator, width: int = 640, height: int = 480) 
     return Rig(cams)
 
 
+# (marker, background) substitution probability of a training image: the paper's M1-M4.
+AUGMENTS = {"none": (0.0, 0.0), "marker": (0.7, 0.0), "background": (0.0, 0.5), "both": (0.7, 0.5)}
+
+
 def synth(out: Path, images: int, seed: int = 0, val_images: int = 300,
-          augment_p: tuple[float, float] = (0.7, 0.5), progress=print) -> dict:
-    """Write the dataset: ``images`` training images (M4 augmentation) and S1-S4."""
+          augment_p: tuple[float, float] = AUGMENTS["both"], progress=True) -> dict:
+    """Write the dataset: ``images`` training images (M4 augmentation unless ``augment_p``
+    says otherwise) and S1-S4. The substitution draws come from the scene's generator whatever
+    the probabilities, so datasets that differ only in ``augment_p`` hold the same scenes.
+    ``progress``: a bar on stderr."""
+    from tqdm import tqdm
+
     out = Path(out)
     if images < 1:
         raise ApplianceError("dataset synth: --images must be at least 1")
@@ -286,6 +295,7 @@ def synth(out: Path, images: int, seed: int = 0, val_images: int = 300,
             for sub in ("images", "labels", "masks"):
                 (out / sub / name).mkdir(parents=True, exist_ok=True)
         done, stats = 0, {"grasper": 0, "bean": 0}
+        bar = tqdm(total=n, desc=f"dataset {split}", unit="img", disable=not progress, mininterval=2)
         while done < n:
             rig = jittered_rig(rng)
             if sim is None:
@@ -318,8 +328,8 @@ def synth(out: Path, images: int, seed: int = 0, val_images: int = 300,
                 cv2.imwrite(str(out / "masks" / names[0] / f"{stem}_object.png"), objects)
                 cv2.imwrite(str(out / "masks" / names[0] / f"{stem}_marker.png"), marker.astype(np.uint8) * 255)
                 done += 1
-            if progress and done % 500 < len(rig):
-                progress(f"dataset: {split} {done}/{n}")
+                bar.update(1)
+        bar.close()
         counts[split] = {"images": n, **stats}
     data = {"path": str(out.resolve()), "train": "images/train", "val": "images/S4",
             "kpt_shape": [4, 3], "flip_idx": list(FLIP_IDX),

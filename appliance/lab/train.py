@@ -20,6 +20,8 @@ from appliance.errors import ApplianceError
 
 # [depth, width, max_channels]; "t" is ours (about 0.9 M parameters), "n" is stock.
 SCALES = {"t": [0.33, 0.125, 1024], "n": [0.33, 0.25, 1024]}
+# YOLO11-pose at our "t" width: what the COCO-pretrained n is sliced down to (sliced_checkpoint).
+SCALES_11 = {"t": [0.50, 0.125, 1024]}
 
 
 def _offline_env(run: Path) -> None:
@@ -87,24 +89,56 @@ def widen_checkpoint(src: Path, dst: Path, channels: int) -> Path:
     return Path(dst)
 
 
-def model_yaml(run: Path, scale: str) -> Path:
-    """Write yolov8-pose with only our scale (the name must not let Ultralytics guess one)."""
+def model_yaml(run: Path, scale: str, family: str = "v8") -> Path:
+    """Write yolov8-pose (or, ``family`` "11", yolo11-pose) with only our scale (the name must
+    not let Ultralytics guess one)."""
     import ultralytics
 
-    src = Path(ultralytics.__file__).parent / "cfg" / "models" / "v8" / "yolov8-pose.yaml"
+    name = {"v8": "yolov8-pose.yaml", "11": "yolo11-pose.yaml"}[family]
+    src = Path(ultralytics.__file__).parent / "cfg" / "models" / family / name
+    scales = SCALES if family == "v8" else SCALES_11
     lines, out, skip = src.read_text().splitlines(), [], False
     for line in lines:
         if line.startswith("scales:"):
-            out += ["scales:", f"  {scale}: {SCALES[scale]}"]
+            out += ["scales:", f"  {scale}: {scales[scale]}"]
             skip = True
             continue
         if skip and line.startswith("  "):
             continue
         skip = False
         out.append(line)
-    path = run / f"easyvis-pose-{scale}.yaml"
+    path = run / f"easyvis-pose-{family}{scale}.yaml"
     path.write_text("\n".join(out) + "\n")
     return path
+
+
+def sliced_checkpoint(src: Path, run: Path, scale: str, kpt_shape=(4, 3), nc: int = 2) -> Path:
+    """A YOLO11-pose of our smaller ``scale`` initialised from the larger pretrained ``src`` by
+    weight selection: every tensor takes the leading slice of the same tensor of ``src`` (the
+    first channels, the first attention heads), so the small model starts with COCO's features
+    where a random start has none. Tensors with no counterpart (the class and keypoint outputs)
+    stay as built."""
+    import torch
+    from ultralytics.nn.tasks import PoseModel
+
+    ck = torch.load(str(src), map_location="cpu", weights_only=False)
+    big = (ck.get("ema") or ck["model"]).float().state_dict()
+    model = PoseModel(str(model_yaml(run, scale, "11")), nc=nc, data_kpt_shape=list(kpt_shape), verbose=False)
+    state, taken = model.state_dict(), 0
+    with torch.no_grad():
+        for name, t in state.items():
+            b = big.get(name)
+            if b is None or b.ndim != t.ndim or any(x > y for x, y in zip(t.shape, b.shape)):
+                continue
+            t.copy_(b[tuple(slice(0, n) for n in t.shape)] if t.ndim else b)
+            taken += 1
+    model.names = {0: "grasper", 1: "bean"}
+    out = run / f"init-sliced-{scale}.pt"
+    torch.save({"model": model, "train_args": {"task": "pose"}, "epoch": -1, "date": ck.get("date"),
+                "version": ck.get("version"), "sliced": {"from": str(src), "tensors": taken, "of": len(state)}},
+               str(out))
+    print(f"sliced {taken} of {len(state)} tensors from {src}", flush=True)
+    return out
 
 
 def train(data: Path, run: Path, hours: float = 1.5, epochs: int = 100, imgsz: int = 320,
@@ -144,7 +178,11 @@ def train(data: Path, run: Path, hours: float = 1.5, epochs: int = 100, imgsz: i
         # Ultralytics' optimizer "auto" ignores lr0 (it picks MuSGD at 0.01 for runs this
         # long), so a given lr0 names that same optimizer explicitly for it to take effect.
         extra = {} if lr0 is None else {"lr0": lr0, "optimizer": "MuSGD", "warmup_epochs": 0}
-        if init and finetune_from_coco(Path(init)):
+        coco = bool(init) and finetune_from_coco(Path(init))
+        if coco and scale != "n":
+            init = sliced_checkpoint(Path(init), run, scale)
+            model = YOLO(str(init), task="pose")
+        if coco:
             # A COCO start fine-tunes: "auto" would pick MuSGD at 0.01 for a 100-epoch
             # nominal run and warm up for 3 epochs, more than a CPU budget of a few epochs holds.
             extra = {"optimizer": "AdamW", "lr0": lr0 or 0.002, "warmup_epochs": 0.2}
