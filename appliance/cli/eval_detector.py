@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from appliance import report_file
+from appliance.errors import ApplianceError
 from appliance.cli.common import subcommand_group, with_model_and_data
 from appliance.lab.evaluate import VARIANTS, evaluate, table
 
@@ -59,6 +60,25 @@ def _plain(o):
     return None if isinstance(o, float) and not np.isfinite(o) else o
 
 
+def cmd_paper_tables(args) -> int:
+    from appliance.cli.common import training_venv
+    from appliance.lab import paper_tables as pt
+
+    training_venv("ultralytics")
+    if args.fractions and not all(0 < f <= 1 for f in args.fractions):
+        raise ApplianceError(f"--fractions {args.fractions}: each a share of the data in (0, 1]")
+    plan = pt.Plan(out=Path(args.out), minutes=args.minutes, images=args.images, seed=args.seed,
+                   init=args.init, scale=args.scale, models=tuple(args.models),
+                   fractions=tuple(args.fractions))
+    results = pt.run(plan)
+    text = pt.markdown(results)
+    (plan.out / "tables.md").write_text(text)
+    png = pt.plot(results, plan.out / "pruning.png")
+    print(text)
+    print(f"wrote {plan.out / 'tables.md'}, {png} and {plan.out / 'tables.json'}")
+    return 0
+
+
 def register(sub) -> None:
     """Add ``eval detector`` to the top-level subparsers ``sub``."""
     ev = subcommand_group(sub, "eval", "evaluate parts of the appliance")
@@ -81,3 +101,20 @@ def register(sub) -> None:
     p.add_argument("--ordered-jaws", action="store_true",
                    help="score jaw tips in the model's slot order (as Ultralytics val does)")
     p.set_defaults(func=cmd_eval_detector)
+
+    from appliance.lab.paper_tables import MODELS, Plan
+
+    t = ev.add_parser("paper-tables", help="train M1-M4 and the pruned M4s, time-boxed, and write the paper's "
+                                           "Table II and pruning tables beside ours, with a plot (the [train] extra)")
+    t.add_argument("--out", default="runs/paper-tables", help="folder for the datasets, runs, tables.md, "
+                                                                "tables.json and pruning.png; a rerun resumes")
+    t.add_argument("--minutes", type=float, default=Plan.minutes, help="training budget of each model")
+    t.add_argument("--images", type=int, default=Plan.images, help="synthetic training images of each dataset")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--init", default=Plan.init, help="start of every model: pretrained (COCO), a .pt, or \"\" "
+                                                     "for none")
+    t.add_argument("--scale", choices=["t", "n"], default=Plan.scale)
+    t.add_argument("--models", nargs="+", choices=list(MODELS), default=list(MODELS))
+    t.add_argument("--fractions", type=float, nargs="*", default=list(Plan.fractions),
+                   help="shares of the M4 data for the pruning table (1.0 is M4 itself)")
+    t.set_defaults(func=cmd_paper_tables)
