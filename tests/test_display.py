@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import time
+import urllib.request
 from pathlib import Path
 
 import pytest
@@ -29,7 +30,8 @@ from selenium.webdriver.common.by import By  # noqa: E402
 from appliance.config.models import Zenoh  # noqa: E402
 from appliance.publish.publisher import open_session  # noqa: E402
 from appliance.publish.schema import ControlMessage  # noqa: E402
-from loopback import free_port
+from loopback import free_port, wait_until
+from test_display_session import session  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 APPLIANCE = Path(sys.executable).with_name("appliance")
@@ -304,3 +306,46 @@ def test_two_boxes_listed_each_view_from_its_own_box(driver, two_boxes, shots):
         pixels[name] = js(driver, "Array.from(easyvis.tiles.get('side').canvas.getContext('2d')"
                                   ".getImageData(5, 120, 1, 1).data)")
     assert abs(pixels["box0"][0] - pixels["box1"][0]) > 20, pixels
+
+
+def session_counts(gw: Gateway) -> dict:
+    with urllib.request.urlopen(f"{gw.base}/healthz", timeout=5) as r:
+        return json.load(r)["sessions"]
+
+
+def test_score_panel_shows_the_running_session_and_no_session_otherwise(driver, gateway, zport, shots):
+    """SessionMessages as the daemon puts them (appliance/publish/publisher.py publish_session), from
+    another client session on loopback; hostile ones are counted at /healthz and never shown."""
+    open_page(driver, f"{gateway.base}/?box=box0")
+    panel = lambda: driver.find_element(By.ID, "session").text  # noqa: E731
+    assert panel() == "no session"
+    s = open_session(Zenoh(mode="client", listen=[], connect=[zport], prefix=PREFIX))
+    try:
+        pub = s.declare_publisher(f"{PREFIX}/box0/session", encoding=zenoh.Encoding.APPLICATION_JSON)
+        pub.put(session().model_dump_json())
+        assert wait_until(lambda: "placed 2" in panel(), 5.0), panel()
+        assert panel() == ("Session: A. Trainee · bean-drop · 1:05 · placed 2 · dropped 1\n"
+                           "path port0 312 mm · port1 280 mm"), panel()
+        assert js(driver, "document.getElementById('session').dataset.state") == "running"
+        driver.save_screenshot(str(shots / "session.png"))
+
+        before = session_counts(gateway)
+        good = session(beans_placed=7).model_dump_json()
+        for n, bad in enumerate([good[:-1] + ', "x": 1}', good.replace('"elapsed_s":65.43', '"elapsed_s":NaN'),
+                                 "not json"], start=1):
+            pub.put(bad)
+            assert wait_until(lambda: session_counts(gateway)["invalid"] == before["invalid"] + n, 5.0, step=0.1), \
+                session_counts(gateway)
+        time.sleep(0.3)
+        assert "placed 2" in panel() and "placed 7" not in panel(), panel()
+
+        pub.put(session(state="stopped", elapsed_s=130.0, beans_placed=3, placements=3).model_dump_json())
+        assert wait_until(lambda: panel().startswith("no session"), 5.0), panel()
+        assert panel() == "no session · last: A. Trainee · bean-drop · 2:10 · placed 3 · dropped 1", panel()
+        counts = session_counts(gateway)
+        assert counts["shown"] == before["shown"] + 1 and counts["invalid"] == before["invalid"] + 3, counts
+    finally:
+        s.close()
+    frames_before = frames(driver)
+    time.sleep(0.5)
+    assert frames(driver) > frames_before, "the views stopped while sessions came in"

@@ -368,7 +368,8 @@ def test_the_gateway_starts_before_the_daemon_and_stops_without_it(tmp_path):
             await s.close()
             return health, texts
         health, texts = asyncio.run(go())
-        assert health == {"zenoh": False, "browsers": 0, "boxes": {}}
+        assert health == {"zenoh": False, "browsers": 0, "boxes": {},
+                          "sessions": {"received": 0, "shown": 0, "invalid": 0, "superseded": 0}}
         assert texts[0]["type"] == "hello" and texts[0]["zenoh"] is False
         assert {"type": "box", "box": "box0", "alive": False, "since": 0} in texts
     finally:

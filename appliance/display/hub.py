@@ -2,9 +2,10 @@
 
 One client session to the daemon's endpoints (or the room's router), scouting off. It
 follows ``<p>/*/alive`` (liveliness, with history: boxes already running are seen at once),
-``<p>/*/pose`` and ``<p>/*/stats`` always, and a box's ``<p>/<box>/view/*`` only while a
-browser watches that box. Every browser watching a box declares
-``<p>/<box>/display/<id>`` so the daemon (and ``appliance doctor``) counts the screens.
+``<p>/*/pose`` and ``<p>/*/stats`` always (and ``<p>/*/session``, through :mod:`.session_feed`),
+and a box's ``<p>/<box>/view/*`` only while a browser watches that box. Every browser
+watching a box declares ``<p>/<box>/display/<id>`` so the daemon (and ``appliance doctor``)
+counts the screens.
 
 Zenoh's callbacks run on its threads, one after another: they copy the sample and hand it
 to the asyncio loop (``call_soon_threadsafe``), nothing more. The session retries its
@@ -56,6 +57,7 @@ class BoxState:
     views: dict[str, float] = field(default_factory=dict)      # view -> wall time of its newest frame
     pose: dict | None = None
     stats: dict | None = None
+    session: dict | None = None            # the newest training-session digest (session_feed.py)
     missing_total: dict[str, int] = field(default_factory=dict)
     frames: int = 0
     bad: int = 0
@@ -206,6 +208,11 @@ class Hub:
         pub.put(msg.model_dump_json())
         self.counts["controls"] += 1
 
+    def subscribe(self, key: str, handler: Callable) -> None:
+        """One more subscriber on the open session; ``handler(key, kind, payload, attachment, rx_ns,
+        rx_wall)`` runs on the loop, as the hub's own do (for :mod:`.session_feed`)."""
+        self._subs.append(self.session.declare_subscriber(key, self._zenoh_cb(handler)))
+
     def box(self, name: str) -> BoxState:
         if name not in self.boxes:
             self.boxes[name] = BoxState(name)
@@ -226,7 +233,8 @@ class Hub:
                     pass
         return cb
 
-    def _box_of(self, key: str, depth: int) -> str | None:
+    def box_of(self, key: str, depth: int) -> str | None:
+        """The box a ``depth``-chunk key under the prefix names; None (counted bad) if it is no name."""
         parts = key[len(self.prefix) + 1:].split("/")
         if len(parts) != depth or not valid_name(parts[0]):
             self.counts["bad"] += 1
@@ -234,7 +242,7 @@ class Hub:
         return parts[0]
 
     def _on_alive(self, key, kind, _payload, _att, _rx_ns, rx_wall) -> None:
-        name = self._box_of(key, 2)
+        name = self.box_of(key, 2)
         if name is None:
             return
         st = self.box(name)
@@ -242,8 +250,8 @@ class Hub:
         if alive != st.alive or not st.since_wall:
             st.alive, st.since_wall = alive, rx_wall
             log.info("box %s %s", name, "is alive" if alive else "went away (alive token gone)")
-            self._broadcast(name, {"type": "boxes", "boxes": [b.summary() for b in self.boxes.values()],
-                                   "changed": name})
+            self.broadcast(name, {"type": "boxes", "boxes": [b.summary() for b in self.boxes.values()],
+                                  "changed": name})
 
     def _on_view(self, key, kind, payload, att, rx_ns, rx_wall) -> None:
         parts = key[len(self.prefix) + 1:].split("/")
@@ -265,13 +273,13 @@ class Hub:
         st.frames += 1
         self.counts["frames"] += 1
         if new_view:
-            self._broadcast(box, {"type": "views", "box": box, "views": sorted(st.views)})
+            self.broadcast(box, {"type": "views", "box": box, "views": sorted(st.views)})
         frame = Frame(box, view, payload, meta, rx_ns, rx_wall)
         for lst in list(self.listeners):
             lst.on_frame(frame)
 
     def _on_pose(self, key, kind, payload, _att, _rx_ns, rx_wall) -> None:
-        box = self._box_of(key, 2)
+        box = self.box_of(key, 2)
         if box is None or kind != zenoh.SampleKind.PUT:
             return
         try:
@@ -283,10 +291,10 @@ class Hub:
         digest["rx_wall"] = rx_wall
         self.box(box).pose = digest
         self.counts["poses"] += 1
-        self._broadcast(box, digest)
+        self.broadcast(box, digest)
 
     def _on_stats(self, key, kind, payload, _att, _rx_ns, rx_wall) -> None:
-        box = self._box_of(key, 2)
+        box = self.box_of(key, 2)
         if box is None or kind != zenoh.SampleKind.PUT:
             return
         try:
@@ -304,8 +312,9 @@ class Hub:
         digest["rx_wall"] = rx_wall
         st.stats = digest
         self.counts["stats"] += 1
-        self._broadcast(box, digest)
+        self.broadcast(box, digest)
 
-    def _broadcast(self, box: str, msg: dict) -> None:
+    def broadcast(self, box: str, msg: dict) -> None:
+        """``msg`` to every listener, on the loop."""
         for lst in list(self.listeners):
             lst.on_message(box, msg)

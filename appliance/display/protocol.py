@@ -12,8 +12,9 @@ done with them (a browser is hostile input: size, JSON shape, finite numbers, bo
   {"type": "reset", "box": "box0", "view": "side"}
 
 Gateway -> browser: JSON text (``hello``, ``boxes``, ``views``, ``pose``, ``stats``,
-``viewpoint``, ``error``) and binary frames: a 4-byte big-endian header length, a JSON
-header (``id``, ``box``, ``view``, ``seq``, ``dropped``), then the JPEG as published.
+``session`` (:mod:`.session_feed`), ``viewpoint``, ``error``) and binary frames: a 4-byte
+big-endian header length, a JSON header (``id``, ``box``, ``view``, ``seq``, ``dropped``),
+then the JPEG as published.
 """
 from __future__ import annotations
 

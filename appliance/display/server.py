@@ -39,6 +39,7 @@ from appliance.display.hub import Frame, Hub
 from appliance.display.orbit import DEFAULT_EYE_MM, DEFAULT_TARGET_MM, Orbit
 from appliance.display.protocol import (Ack, Auth, Hello, Orbit as OrbitMsg, ProtocolError, Reset, Watch, Zoom,
                                         pack_frame, parse_client)
+from appliance.display.session_feed import SessionFeed
 from appliance.errors import ConfigError
 from appliance.publish.schema import ControlMessage
 
@@ -226,7 +227,7 @@ class Client:
                              "since": st.since_wall if st else 0}
         if st is not None:
             self.texts["views"] = {"type": "views", "box": box, "views": sorted(st.views)}
-            for kind in ("pose", "stats"):
+            for kind in ("pose", "stats", "session"):
                 msg = getattr(st, kind)
                 if msg is not None:
                     self.texts[kind] = msg
@@ -320,6 +321,7 @@ class Gateway:
         self.zid_tag = f"{secrets.token_hex(4)}-"     # display tokens of this gateway: <tag><client id>
         self.loopback_only = _is_loopback(cfg.host)
         self.hub.listeners.add(self)        # box changes reach the pacer too
+        self.sessions = SessionFeed(self.hub)   # the trainee's running score, <p>/*/session
 
     # the gateway listens to the hub like a browser does: a box that comes back gets its viewpoints
     def on_frame(self, frame: Frame) -> None:
@@ -379,7 +381,7 @@ class Gateway:
         return web.FileResponse(STATIC / "index.html")
 
     async def _health(self, _request: web.Request) -> web.Response:
-        body = {"zenoh": self.hub.connected, "browsers": len(self.clients),
+        body = {"zenoh": self.hub.connected, "browsers": len(self.clients), "sessions": self.sessions.counts,
                 "boxes": {b.name: b.alive for b in self.hub.boxes.values()}}
         return web.json_response(body)
 

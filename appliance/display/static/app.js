@@ -1,7 +1,7 @@
 // The EasyVis operating-room display: the box's rendered views, live, its 3D poses as numbers,
-// and its health in one line. Plain JavaScript, no build step. The gateway sends each view's
-// newest frame only after this page has drawn the one before (the "ack"), so a slow screen
-// shows fewer frames, never older ones.
+// the trainee's running score, and its health in one line. Plain JavaScript, no build step.
+// The gateway sends each view's newest frame only after this page has drawn the one before
+// (the "ack"), so a slow screen shows fewer frames, never older ones.
 "use strict";
 
 (() => {
@@ -21,7 +21,7 @@
   const state = {
     ws: null, role: null, box: wantBox, boxes: [], alive: null, aliveSince: 0,
     noSignalMs: 600, operators: false, tiles: new Map(), stats: null, statsAt: 0,
-    pose: null, poseAt: 0, linkDownSince: null, retryMs: 500, errors: [], lastError: null,
+    pose: null, poseAt: 0, session: null, linkDownSince: null, retryMs: 500, errors: [], lastError: null,
     refused: false, pendingToken: null,
   };
   window.easyvis = state;       // for a look from the browser's console (and the tests)
@@ -82,6 +82,8 @@
         state.operators = msg.operators;
         setRole(msg.role);
         setBoxes(msg.boxes);
+        state.session = null;      // (re)connected: the gateway sends the box's session, if one runs
+        drawSession();
         break;
       case "role":
         if (msg.role === "operator" && state.pendingToken) sessionStorage.setItem("easyvis-token", state.pendingToken);
@@ -94,6 +96,7 @@
       case "views": if (msg.box === state.box) for (const v of msg.views) tile(v); break;
       case "pose": state.pose = msg; state.poseAt = Date.now(); drawPose(); break;
       case "stats": state.stats = msg; state.statsAt = Date.now(); break;
+      case "session": if (msg.box === state.box) { state.session = msg; drawSession(); } break;
       case "viewpoint": {
         const t = state.tiles.get(msg.view);
         if (t) t.viewpoint = msg;
@@ -274,6 +277,32 @@
     el.append(line(`${p.beans} bean${p.beans === 1 ? "" : "s"} in view`));
   }
 
+  // the training session: who, what, how long, the beans, each tool's path (session_feed.py)
+  function clock(s) {
+    if (s === null || s === undefined) return "–";
+    const t = Math.floor(s), h = Math.floor(t / 3600), m = Math.floor(t / 60) % 60, sec = t % 60;
+    const mm = h ? String(m).padStart(2, "0") : String(m);
+    return (h ? h + ":" : "") + mm + ":" + String(sec).padStart(2, "0");
+  }
+
+  function drawSession() {
+    const el = $("session");
+    const s = state.session;
+    const who = s ? [s.trainee || "trainee", s.task].filter(Boolean).join(" · ") : "";
+    const beans = s ? `placed ${s.beans_placed} · dropped ${s.drops}` + (s.lost ? ` · lost ${s.lost}` : "") : "";
+    el.dataset.state = s ? s.state : "none";
+    el.classList.toggle("idle", !s || s.state !== "running");
+    if (!s || s.state === "none") { el.textContent = "no session"; return; }
+    if (s.state === "stopped") {
+      el.textContent = `no session · last: ${who} · ${clock(s.elapsed_s)} · ${beans}`;
+      return;
+    }
+    el.textContent = "";
+    el.append(line(`Session: ${who} · ${clock(s.elapsed_s)} · ${beans}`));
+    const paths = s.tools.map((t) => `${t.tool} ${fmt(t.path_length_mm, 0)} mm`).join(" · ");
+    if (paths) el.append(line("path " + paths));
+  }
+
   function line(text) {
     const d = document.createElement("div");
     d.textContent = text;
@@ -304,6 +333,7 @@
       poseEl.textContent = "no pose since " + hhmmss(state.poseAt);
     }
     poseEl.classList.toggle("stale", poseStale);
+    $("session").classList.toggle("stale", linkDown);
     health(now, linkDown);
   }
 
