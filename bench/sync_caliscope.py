@@ -9,7 +9,7 @@ grouped into frame sets:
 
   software  SoftwareSync by capture time at each tolerance: sets formed, views missing, frames
             late, sets whose frames all share one of the recording's own sync_index, and the
-            sync figures the live stats and doctor show (drivers.sync.SyncMeter)
+            sync figures the live stats and doctor show (drivers.sync_meter.SyncMeter)
   hardware  HardwareSync by the recording's sync_index as if it were a trigger's pulse count,
             at each tolerance: frames taken out as not exposed with the others
 
@@ -30,7 +30,8 @@ sys.path.insert(0, str(ROOT))
 
 from drivers import v4l2_ioctl as vio  # noqa: E402
 from drivers.source import Frame, FrameSet  # noqa: E402
-from drivers.sync import HardwareSync, SoftwareSync, SyncMeter, make_frameset  # noqa: E402
+from drivers.sync import HardwareSync, SoftwareSync, make_frameset  # noqa: E402
+from drivers.sync_meter import SyncMeter  # noqa: E402
 
 MS = 1_000_000
 S = 1_000_000_000

@@ -399,7 +399,7 @@ class V4L2Source:
     def sync_counts(self) -> dict[str, dict[str, int]]:
         """Per camera, what the live sync figures show beside the frame sets' own: the driver's
         dropped and corrupt buffers, frames late for their set, and with the trigger those out
-        of the tolerance and the pulse slips (drivers.sync.SyncMeter.figures' counts)."""
+        of the tolerance and the pulse slips (drivers.sync_meter.SyncMeter.figures' counts)."""
         st = self.sync.stats
         out = {}
         for c in self.cameras:

@@ -237,7 +237,7 @@ def test_hardware_sync_without_tolerance_groups_by_sequence_alone():
 
 
 def test_sync_meter_skew_drift_jitter_and_drops():
-    from drivers.sync import SyncMeter
+    from drivers.sync_meter import SyncMeter
 
     meter = SyncMeter(["a", "b", "c"], tolerance_ns=4 * MS, window=300)
     rng = np.random.default_rng(1)
@@ -262,7 +262,7 @@ def test_sync_meter_skew_drift_jitter_and_drops():
 
 
 def test_sync_meter_warns_of_a_counter_only_while_it_grows():
-    from drivers.sync import SyncMeter
+    from drivers.sync_meter import SyncMeter
 
     meter = SyncMeter(["a", "b"], tolerance_ns=4 * MS, window=10)
 
@@ -281,7 +281,7 @@ def test_sync_meter_warns_of_a_counter_only_while_it_grows():
 
 
 def test_sync_meter_tells_a_view_out_of_its_set_from_a_dropped_one():
-    from drivers.sync import SyncMeter
+    from drivers.sync_meter import SyncMeter
 
     cams = ("a", "b", "c")
     meter = SyncMeter(cams, tolerance_ns=4 * MS, window=100)
@@ -300,7 +300,7 @@ def test_sync_meter_tells_a_view_out_of_its_set_from_a_dropped_one():
 def test_caliscope_sync_figures(caliscope_dir):
     """The real recording's frame sets: per-camera skew and interval as the live stats show them."""
     from drivers.replay import load_recording
-    from drivers.sync import sync_figures
+    from drivers.sync_meter import sync_figures
 
     rec = load_recording(caliscope_dir / "calibration" / "extrinsic")
     frames = sorted((Frame(r.camera, IMG, r.capture_ns, r.sequence)

@@ -16,7 +16,8 @@ import pytest
 
 from drivers import v4l2_ioctl as vio
 from drivers.source import Frame
-from drivers.sync import SoftwareSync, sync_figures
+from drivers.sync import SoftwareSync
+from drivers.sync_meter import sync_figures
 
 MS = 1_000_000
 S = 1_000_000_000

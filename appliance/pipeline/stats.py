@@ -10,7 +10,7 @@ import threading
 import time
 
 import numpy as np
-from drivers.sync import SyncMeter
+from drivers.sync_meter import SyncMeter
 
 # decode: JPEG (MJPEG) frames that reach the loop still encoded; 0 for sources that deliver pixels
 STAGES = ("acquire", "decode", "detect", "reconstruct", "render", "publish")
@@ -36,7 +36,7 @@ class Ring:
 
 
 class LoopStats:
-    """sync_tolerance_ns: what the sync figures (drivers.sync.SyncMeter, the same as doctor's)
+    """sync_tolerance_ns: what the sync figures (drivers.sync_meter.SyncMeter, the same as doctor's)
     compare with; sync_counts: the source's own per-camera counters (V4L2Source.sync_counts)."""
 
     def __init__(self, cameras: list[str], warmup: int = 10, sync_tolerance_ns: int = 16_666_666,

@@ -71,7 +71,7 @@ class StageStats(_Msg):
 
 
 class CameraSyncStats(_Msg):
-    """One camera's sync over the last frame sets (drivers.sync.CameraSync; ms, None: not
+    """One camera's sync over the last frame sets (drivers.sync_meter.CameraSync; ms, None: not
     measurable): median and p95 of its offset from its set's reference time, how far that
     moved across the window, its frame interval's median and standard deviation, the frames
     of its own sequence that reached no frame set since start, and the sets of the window it
@@ -94,7 +94,7 @@ class SyncWarningMsg(_Msg):
 
 
 class SyncReport(_Msg):
-    """The source's sync, as `appliance doctor`'s sync line computes it (drivers.sync.SyncMeter)."""
+    """The source's sync, as `appliance doctor`'s sync line computes it (drivers.sync_meter.SyncMeter)."""
 
     tolerance_ms: float
     span_s: float                            # capture time the window covers

@@ -261,8 +261,8 @@ def _exposure(cap: Capture) -> Check:
 
 def _sync(cap: Capture, cfg: ApplianceConfig) -> Check:
     """Sync skew, drift, interval jitter and drops: the same figures as the live stats' ``sync``
-    (drivers.sync.SyncMeter, over every frame set read here as one window)."""
-    from drivers.sync import sync_figures
+    (drivers.sync_meter.SyncMeter, over every frame set read here as one window)."""
+    from drivers.sync_meter import sync_figures
 
     from appliance.pipeline.build import sync_tolerance_ns
 
