@@ -19,14 +19,11 @@ from __future__ import annotations
 
 import asyncio
 import ipaddress
-import itertools
 import json
 import logging
 import secrets
 import ssl
 import time
-from collections import deque
-from dataclasses import dataclass, field
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -38,271 +35,22 @@ from appliance.display.access import OPERATOR, VIEWER, Access
 from appliance.display.hub import Frame, Hub
 from appliance.display.orbit import DEFAULT_EYE_MM, DEFAULT_TARGET_MM, Orbit
 from appliance.display.protocol import (Ack, Auth, Hello, Orbit as OrbitMsg, ProtocolError, Reset, Watch, Zoom,
-                                        pack_frame, parse_client)
+                                        parse_client)
+from appliance.display.client import RATE_PER_S, Client
+from appliance.display.pacer import Metrics, Pacer
 from appliance.display.session_feed import SessionFeed
 from appliance.errors import ConfigError
-from appliance.publish.schema import ControlMessage
 
 log = logging.getLogger(__name__)
 
 STATIC = Path(__file__).with_name("static")
 HELLO_TIMEOUT_S = 5.0          # a connection that says nothing is closed
-ACK_TIMEOUT_S = 1.0            # a frame not acknowledged by then is taken as lost (the view goes on)
-POSE_INTERVAL_S = 0.1          # numbers a person reads: 10 updates a second is plenty
 WS_MAX_BYTES = 16 * 1024       # aiohttp closes (1009) above this; protocol.MAX_MESSAGE_BYTES answers below it
-RATE_PER_S, RATE_BURST = 300.0, 300.0   # browser messages (acks included: 5 views at 30 fps are 150/s)
-ERRORS_PER_S = 10              # error replies a second; the rest are counted into the next one
 AUTH_FAILURES = 5              # wrong tokens before the connection is closed
 AUTH_DELAY_S = 0.5             # after each wrong token
 CLOSE_UNAUTHORIZED = 4401
 CLOSE_POLICY = 1008
 _LOOPBACK_NAMES = ("localhost",)
-
-
-@dataclass
-class Metrics:
-    """The gateway's own figures: frames sent, dropped (newest-wins), and per drawn frame the
-    times in ms: capture -> drawn (glass to glass), gateway receipt -> drawn, capture -> publish."""
-
-    sent: int = 0
-    dropped: int = 0
-    acked: int = 0
-    ack_lost: int = 0
-    glass_ms: deque = field(default_factory=lambda: deque(maxlen=100_000))
-    browser_ms: deque = field(default_factory=lambda: deque(maxlen=100_000))
-    publish_ms: deque = field(default_factory=lambda: deque(maxlen=100_000))
-
-    def reset(self) -> None:
-        self.sent = self.dropped = self.acked = self.ack_lost = 0
-        for d in (self.glass_ms, self.browser_ms, self.publish_ms):
-            d.clear()
-
-
-class Pacer:
-    """Viewpoint moves per box, at most ``rate_hz`` sends a second; the newest waiting move goes
-    at the next slot (a drag ends where it was let go). Orbits start from the config's viewpoints."""
-
-    def __init__(self, hub: Hub, rate_hz: float, viewpoints: dict[str, Orbit]) -> None:
-        self.hub = hub
-        self.interval_s = 1.0 / rate_hz
-        self.start = dict(viewpoints)
-        self.orbits: dict[tuple[str, str], Orbit] = {}
-        self._pending: dict[str, dict[str, Orbit]] = {}
-        self._last: dict[str, float] = {}
-        self._timers: dict[str, asyncio.TimerHandle] = {}
-        self.sent = 0
-
-    def orbit(self, box: str, view: str) -> Orbit:
-        o = self.orbits.get((box, view)) or self.start.get(view)
-        return o or Orbit.from_eye(DEFAULT_EYE_MM, DEFAULT_TARGET_MM)
-
-    def move(self, box: str, view: str, orbit: Orbit) -> None:
-        self.orbits[(box, view)] = orbit
-        self._pending.setdefault(box, {})[view] = orbit
-        self._schedule(box)
-
-    def again(self, box: str) -> None:
-        """The daemon of ``box`` came back: give it the viewpoints moved before it went."""
-        for (b, view), o in self.orbits.items():
-            if b == box:
-                self._pending.setdefault(box, {})[view] = o
-        if self._pending.get(box):
-            self._schedule(box)
-
-    def _schedule(self, box: str) -> None:
-        if box in self._timers:
-            return
-        wait = self._last.get(box, -1e9) + self.interval_s - time.monotonic()
-        if wait <= 0:
-            self._flush(box)
-        else:
-            self._timers[box] = asyncio.get_running_loop().call_later(wait, self._flush, box)
-
-    def _flush(self, box: str) -> None:
-        self._timers.pop(box, None)
-        self._last[box] = time.monotonic()
-        for view, o in self._pending.pop(box, {}).items():
-            try:
-                self.hub.send_control(box, ControlMessage(name=view, eye=o.eye, target=o.target,
-                                                          fov_deg=o.fov_deg))
-                self.sent += 1
-            except Exception as exc:          # a closed session, a Zenoh error: say it, go on
-                log.warning("display: control for %s/%s not sent: %s", box, view, exc)
-
-
-class Client:
-    """One browser's WebSocket: its role, the box it watches, its frame slots and what is in flight."""
-
-    _ids = itertools.count(1)
-
-    def __init__(self, gw: Gateway, ws: web.WebSocketResponse, remote: str) -> None:
-        self.gw, self.ws, self.remote = gw, ws, remote
-        self.id = f"web{next(self._ids)}"
-        self.role: str | None = None
-        self.box: str | None = None
-        self.views: set[str] | None = None
-        self.slots: dict[str, Frame] = {}
-        self.in_flight: dict[str, tuple[int, int, Frame]] = {}     # view -> (frame id, send ns, frame)
-        self.by_id: dict[int, str] = {}
-        self.dropped: dict[str, int] = {}
-        self.texts: dict[str, dict] = {}         # newest-wins per kind (pose, stats, views, boxes, ...)
-        self.queue: deque[dict] = deque(maxlen=64)   # errors, role changes: each one said once
-        self.wake = asyncio.Event()
-        self.closed = False
-        self.token = None
-        self._frame_ids = itertools.count(1)
-        self._last_pose = 0.0
-        self._bucket, self._bucket_t = RATE_BURST, time.monotonic()
-        self._errors_t, self._errors_n, self._errors_held = 0.0, 0, 0
-        self.auth_failures = 0
-
-    # -- from the hub (on the loop) ------------------------------------------------------
-
-    def on_frame(self, frame: Frame) -> None:
-        if frame.box != self.box or (self.views is not None and frame.view not in self.views):
-            return
-        if frame.view in self.slots:
-            self.dropped[frame.view] = self.dropped.get(frame.view, 0) + 1
-            self.gw.metrics.dropped += 1
-        self.slots[frame.view] = frame
-        self.wake.set()
-
-    def on_message(self, box: str, msg: dict) -> None:
-        if msg["type"] == "boxes":
-            self.texts["boxes"] = msg
-            if msg.get("changed") == self.box:
-                st = self.gw.hub.boxes.get(box)
-                self.texts["box"] = {"type": "box", "box": box, "alive": bool(st and st.alive),
-                                     "since": st.since_wall if st else 0}
-        elif box == self.box:
-            self.texts[msg["type"]] = msg
-        else:
-            return
-        self.wake.set()
-
-    def on_connected(self) -> None:
-        self.texts["link"] = {"type": "link", "zenoh": True}
-        if self.box is not None and self.token is None:
-            self.token = self.gw.hub.display_token(self.box, f"{self.gw.zid_tag}{self.id}")
-        self.wake.set()
-
-    # -- what the browser sends ------------------------------------------------------------
-
-    def allow(self) -> bool:
-        now = time.monotonic()
-        self._bucket = min(RATE_BURST, self._bucket + (now - self._bucket_t) * RATE_PER_S)
-        self._bucket_t = now
-        if self._bucket < 1:
-            return False
-        self._bucket -= 1
-        return True
-
-    def error(self, text: str, about: str | None = None) -> None:
-        now = time.monotonic()
-        if now - self._errors_t >= 1.0:
-            self._errors_t, self._errors_n = now, 0
-        self._errors_n += 1
-        if self._errors_n > ERRORS_PER_S:
-            self._errors_held += 1
-            return
-        more = f" ({self._errors_held} more errors not shown)" if self._errors_held else ""
-        self._errors_held = 0
-        self.queue.append({"type": "error", "error": text + more, "about": about})
-        self.wake.set()
-
-    def watch(self, box: str, views: list[str] | None) -> None:
-        if box != self.box:
-            if self.box is not None:
-                self.gw.hub.unwatch(self.box)
-                self._undeclare()
-            self.box = box
-            self.gw.hub.watch(box)
-            self.token = self.gw.hub.display_token(box, f"{self.gw.zid_tag}{self.id}")
-        self.views = set(views) if views is not None else None
-        self.slots.clear()
-        self.in_flight.clear()
-        self.by_id.clear()
-        st = self.gw.hub.boxes.get(box)
-        self.texts["box"] = {"type": "box", "box": box, "alive": bool(st and st.alive),
-                             "since": st.since_wall if st else 0}
-        if st is not None:
-            self.texts["views"] = {"type": "views", "box": box, "views": sorted(st.views)}
-            for kind in ("pose", "stats", "session"):
-                msg = getattr(st, kind)
-                if msg is not None:
-                    self.texts[kind] = msg
-        self.wake.set()
-
-    def ack(self, msg: Ack) -> None:
-        view = self.by_id.pop(msg.id, None)
-        if view is None:
-            return                    # late (taken as lost already) or made up: nothing to do
-        fid, send_ns, frame = self.in_flight.pop(view)
-        now = time.monotonic_ns()
-        draw_ns = min(msg.draw_ms * 1e6, now - send_ns)
-        drawn_ns = now - (now - send_ns - draw_ns) / 2
-        m = self.gw.metrics
-        m.acked += 1
-        m.browser_ms.append((drawn_ns - frame.rx_ns) / 1e6)
-        if frame.meta is not None:
-            m.glass_ms.append((drawn_ns - frame.meta.capture_ns) / 1e6)
-            m.publish_ms.append((frame.meta.publish_ns - frame.meta.capture_ns) / 1e6)
-        self.wake.set()
-
-    # -- the sender task ---------------------------------------------------------------
-
-    async def send_loop(self) -> None:
-        ws = self.ws
-        while not self.closed and not ws.closed:
-            try:
-                await asyncio.wait_for(self.wake.wait(), timeout=POSE_INTERVAL_S)
-            except asyncio.TimeoutError:
-                pass
-            self.wake.clear()
-            while self.queue:
-                await ws.send_str(json.dumps(self.queue.popleft()))
-            now = time.monotonic()
-            for kind in list(self.texts):
-                if kind == "pose" and now - self._last_pose < POSE_INTERVAL_S:
-                    continue
-                msg = self.texts.pop(kind)
-                if kind == "pose":
-                    self._last_pose = now
-                await ws.send_str(json.dumps(msg))
-            now_ns = time.monotonic_ns()
-            for view, (fid, send_ns, _) in list(self.in_flight.items()):
-                if now_ns - send_ns > ACK_TIMEOUT_S * 1e9:
-                    del self.in_flight[view]
-                    self.by_id.pop(fid, None)
-                    self.gw.metrics.ack_lost += 1
-            for view in list(self.slots):
-                if view in self.in_flight:
-                    continue
-                frame = self.slots.pop(view)
-                fid = next(self._frame_ids)
-                self.in_flight[view] = (fid, time.monotonic_ns(), frame)
-                self.by_id[fid] = view
-                head = {"id": fid, "box": frame.box, "view": view,
-                        "seq": frame.meta.seq if frame.meta else -1,
-                        "w": frame.meta.width if frame.meta else 0, "h": frame.meta.height if frame.meta else 0,
-                        "dropped": self.dropped.get(view, 0), "rx_wall": frame.rx_wall}
-                await ws.send_bytes(pack_frame(head, frame.jpeg))
-                self.gw.metrics.sent += 1
-
-    def _undeclare(self) -> None:
-        if self.token is not None:
-            try:
-                self.token.undeclare()
-            except Exception:
-                pass
-            self.token = None
-
-    def close(self) -> None:
-        self.closed = True
-        self.wake.set()
-        if self.box is not None:
-            self.gw.hub.unwatch(self.box)
-        self._undeclare()
 
 
 class Gateway:
