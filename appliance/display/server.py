@@ -23,7 +23,6 @@ import json
 import logging
 import secrets
 import ssl
-import time
 from pathlib import Path
 from urllib.parse import urlsplit
 
