@@ -36,6 +36,22 @@ def with_config(p):
     return p
 
 
+def daemon_args(p):
+    """``--config``, where the running daemon is and this operator's identity, on ``p`` (returned):
+    the arguments of the commands that talk to ``appliance run`` over Zenoh."""
+    with_config(p)
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="the daemon's or router's endpoint (default: the config's zenoh.listen)")
+    p.add_argument("--box", help="box name (default: the config's box)")
+    p.add_argument("--wait", type=float, default=5.0, metavar="S", help="how long to wait for the answer")
+    p.add_argument("--tls-ca", metavar="PEM", help="the site CA (default: the config's zenoh.tls.ca)")
+    p.add_argument("--tls-cert", metavar="PEM", help="this operator's certificate, for mutual TLS")
+    p.add_argument("--tls-key", metavar="PEM", help="this operator's private key, for mutual TLS")
+    p.add_argument("--user", help="user name to give the daemon or router (zenoh.auth)")
+    p.add_argument("--password-file", metavar="FILE", help="a file whose first line is --user's password")
+    return p
+
+
 def with_model_and_data(p):
     """``--config``, ``--data`` (an ``appliance dataset synth`` folder) and ``--model`` on ``p``
     (returned): the detector commands' common arguments."""

@@ -5,7 +5,7 @@ import datetime
 import json
 from pathlib import Path
 
-from appliance.cli.common import subcommand_group, with_config
+from appliance.cli.common import daemon_args, subcommand_group, with_config
 from appliance.config import load_config
 from appliance.errors import ApplianceError
 
@@ -17,11 +17,11 @@ def register(sub) -> None:
                                    "events and motion metrics (docs/scoring.md). start/stop talk to the "
                                    "running appliance over Zenoh; summary/list read the state directory.")
     ssub = s.add_subparsers(dest="session_command", required=True, metavar="ACTION")
-    st = _daemon_args(ssub.add_parser("start", help="start a session on the running appliance"))
+    st = daemon_args(ssub.add_parser("start", help="start a session on the running appliance"))
     st.add_argument("--trainee", required=True, help="who is training (written in the summary)")
     st.add_argument("--task", default="bean-drop", help="the task (default bean-drop)")
     st.set_defaults(func=cmd_start)
-    sp = _daemon_args(ssub.add_parser("stop", help="stop the running session and print its summary"))
+    sp = daemon_args(ssub.add_parser("stop", help="stop the running session and print its summary"))
     sp.set_defaults(func=cmd_stop)
     sm = with_config(ssub.add_parser("summary", help="print a session's summary (default: the last one)"))
     sm.add_argument("path", nargs="?", help="a session folder or its summary.json (default: the newest "
@@ -41,20 +41,6 @@ def register(sub) -> None:
     e.add_argument("--oracle", action="store_true", help="the simulator's ground truth as detector")
     e.add_argument("--out", default="runs/scoring", help="summaries go to OUT/sessions/<id>/")
     e.set_defaults(func=cmd_eval_scoring)
-
-
-def _daemon_args(p):
-    with_config(p)
-    p.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help="the daemon's or router's endpoint (default: the config's zenoh.listen)")
-    p.add_argument("--box", help="box name (default: the config's box)")
-    p.add_argument("--wait", type=float, default=5.0, metavar="S", help="how long to wait for the answer")
-    p.add_argument("--tls-ca", metavar="PEM", help="the site CA (default: the config's zenoh.tls.ca)")
-    p.add_argument("--tls-cert", metavar="PEM", help="this operator's certificate, for mutual TLS")
-    p.add_argument("--tls-key", metavar="PEM", help="this operator's private key, for mutual TLS")
-    p.add_argument("--user", help="user name to give the daemon or router (zenoh.auth)")
-    p.add_argument("--password-file", metavar="FILE", help="a file whose first line is --user's password")
-    return p
 
 
 def _send(args, msg):

@@ -64,6 +64,14 @@ class Background(Strict):
         "a mesh cell whose corners' depths differ by more than this fraction is a depth "
         "discontinuity (a cup's rim over the floor) and left open"))
 
+    refresh_nice: int = Field(19, ge=0, le=19, description=(
+        "niceness of the process that reconstructs a background asked of the running daemon "
+        "(`appliance background refresh`); 19, the lowest priority: the loop keeps its rate and "
+        "the reconstruction takes the CPU it leaves"))
+    refresh_timeout_s: float = Field(600.0, gt=0, le=3600, description=(
+        "a capture asked of the running daemon that has not been drawn within this long is "
+        "stopped and reported failed; the previous background stays"))
+
     @model_validator(mode="after")
     def _range(self) -> "Background":
         if self.depth_max_mm <= self.depth_min_mm:

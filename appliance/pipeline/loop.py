@@ -30,9 +30,10 @@ from appliance.publish.publisher import Publisher
 from appliance.reconstruct.reconstructor import Reconstruction, Reconstructor
 from appliance.render.novel import NovelViews, load_background
 from appliance.render.background_file import BackgroundFile
+from appliance.pipeline.background_refresh import BackgroundRefresh
 from appliance.pipeline.build import (build_detector, build_rig, build_source, check_rig, sync_tolerance_ns,
                                       viewpoint_bounds)
-from appliance.publish.schema import FrameMeta, StatsMessage
+from appliance.publish.schema import BackgroundRequest, BackgroundStatus, FrameMeta, StatsMessage
 from appliance.pipeline.stats import Degrader, LoopStats
 from appliance.reconstruct.track import Tracker
 from appliance.score.session import SessionScorer
@@ -75,6 +76,7 @@ class Processed:
     fs: object            # drivers.source.FrameSet
     rec: Reconstruction
     started_ns: int       # when the main thread took the frame set
+    dets: list | None = None    # V lists of Detection, as detect_frameset gave them
 
 
 class Pipeline:
@@ -110,6 +112,10 @@ class Pipeline:
         self.acquire_alive = 0.0        # monotonic s the acquire thread last came back from the source
         self.source_done = threading.Event()     # a replay came to its end
         self._rendering = False
+        # a new background file (appliance background capture) is drawn without a restart, and
+        # one captured while the loop runs (appliance background refresh) is handed over
+        self.background = BackgroundFile(cfg.render.background, cfg.resolve)
+        self.refresh = BackgroundRefresh(cfg, self.rig, self.background, self.stop)
 
     # -- acquire ---------------------------------------------------------------
     def _acquire(self) -> None:
@@ -160,7 +166,7 @@ class Pipeline:
         for msg in self.scorer.update(rec, fs.capture_ns / 1e9):      # score (after the pose)
             if self.publisher is not None:
                 self.publisher.publish_session(msg)
-        return Processed(fs, rec, started)
+        return Processed(fs, rec, started, dets)
 
     # -- render -> publish (render thread) --------------------------------------
     def _render(self) -> None:
@@ -171,10 +177,8 @@ class Pipeline:
             self._fault("render", exc)
             self.stop.set()
             return
-        # a new background file (appliance background capture) is drawn without a restart
-        background = BackgroundFile(self.cfg.render.background, self.cfg.resolve)
         while not self.stop.is_set():
-            mesh = background.poll()
+            mesh = self.background.poll()
             if mesh is not None:
                 self.novel.set_background(mesh)
             item = self.scenes.get(timeout=0.5)
@@ -231,6 +235,10 @@ class Pipeline:
             raise ControlRefused(f"viewpoint {msg.name!r}: the renderer is not up yet; send it again")
         self.novel.set_viewpoint(msg.name, msg.eye, msg.target, msg.fov_deg)
 
+    def on_background(self, req: BackgroundRequest) -> BackgroundStatus:
+        """Start a background capture (a Zenoh thread; returns at once); ControlRefused says why not."""
+        return self.refresh.request(req)
+
     def on_session_control(self, msg) -> None:
         """Start or stop a training session (a SessionControl, any thread): at the next frame set."""
         self.scorer.command(msg)
@@ -242,7 +250,7 @@ class Pipeline:
         viewpoints = {vp.name: {"eye": list(vp.eye), "target": list(vp.target), "fov_deg": vp.fov_deg}
                       for vp in (novel.viewpoints if novel is not None else self.cfg.render.viewpoints)}
         return StatsMessage(**snap, detector_passes=self.detector.counters(), controls=controls,
-                            viewpoints=viewpoints)
+                            viewpoints=viewpoints, background=self.refresh.status())
 
     def _next_frameset(self):
         """The newest frame set; or, if it has waited so long that the next is due within
@@ -295,6 +303,7 @@ class Pipeline:
                         if self.scenes.put(done):             # the render thread starts on it now
                             self.stats.drop()
                         self.detector.observe(done.rec)       # where to look next: off the latency path
+                        self.refresh.offer(done)              # a background capture asked: its frame sets
                         if self.on_processed is not None:
                             self.on_processed(done)
                     except Exception as exc:
@@ -307,6 +316,7 @@ class Pipeline:
             self.stop.set()
             for t in threads:
                 t.join(timeout=2.0)
+            self.refresh.close()
             self.source.close()
             sys.setswitchinterval(switch)
             last = self.scorer.stop()                         # a session still running: its summary

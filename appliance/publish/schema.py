@@ -10,6 +10,8 @@ Key space per box (``<p>`` = zenoh.prefix, default "easyvis"; ``<box>`` = box na
   <p>/<box>/display/<id>  liveliness token of each display (appliance watch), counted by doctor
   <p>/<box>/session       SessionMessage JSON: a training session's running score (appliance/score/)
   <p>/<box>/session/control  SessionControl JSON: start or stop a session
+  <p>/<box>/background/capture  queryable: a BackgroundRequest in, BackgroundStatus JSON out (or
+                          an error reply saying why not): capture the background while the loop runs
 """
 from __future__ import annotations
 
@@ -18,7 +20,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-SCHEMA_VERSION = 4  # 2: ToolPose.port_mm; 3: StatsMessage.controls; 4: StatsMessage.sync
+SCHEMA_VERSION = 5  # 2: ToolPose.port_mm; 3: StatsMessage.controls; 4: StatsMessage.sync;
+                    # 5: StatsMessage.background
 
 
 class _Msg(BaseModel):
@@ -108,6 +111,25 @@ class SyncReport(_Msg):
     warnings: list[SyncWarningMsg] = []      # over the tolerance now: journal and STATUS= too
 
 
+class BackgroundStatus(_Msg):
+    """Where a background capture of the running daemon stands (``pipeline/background_refresh.py``):
+    idle (none asked since start), collecting frame sets from the loop, reconstructing (a
+    low-priority process), swapping (written; waiting for the render thread to draw it), done
+    (drawn), failed (``text`` says why; the previous background stays)."""
+
+    state: Literal["idle", "collecting", "reconstructing", "swapping", "done", "failed"] = "idle"
+    text: str = ""                           # the last progress line, or the error
+    frames: int = 0                          # frame sets taken so far
+    frames_wanted: int = 0
+    tools_out: bool = False                  # true: taken as they came, no tool masked
+    elapsed_s: float | None = None           # since it was asked (for the last one: how long it took)
+    seconds: dict[str, float] = {}           # collect, reconstruct, write: how long each took
+    triangles: int = 0                       # of the new mesh
+    path: str = ""                           # the file written (its predecessor kept as <path>.prev)
+    refreshes: int = 0                       # captures drawn since start
+    failures: int = 0                        # captures failed since start
+
+
 class StatsMessage(_Msg):
     v: int = SCHEMA_VERSION
     box: str
@@ -137,6 +159,7 @@ class StatsMessage(_Msg):
     # the viewpoints rendered now, by name: eye and target (mm, rig frame), fov_deg; what a
     # display's drag moved shows here once the daemon has applied it
     viewpoints: dict[str, dict[str, list[float] | float]] = {}
+    background: BackgroundStatus | None = None   # the last background capture asked of the daemon
 
 
 CONTROL_MAX_MM = 100_000.0      # no box is 100 m across; the daemon bounds eye and target far tighter
@@ -183,6 +206,25 @@ class ControlMessage(_Msg):
             raise ValueError(f"eye {list(self.eye)} and target {list(self.target)} are less than "
                              f"{CONTROL_MIN_LOOK_MM:g} mm apart: no direction to look in")
         return self
+
+
+BACKGROUND_MAX_FRAMES = 50     # frame sets kept (as their JPEGs) until the capture has them all
+
+
+class BackgroundRequest(_Msg):
+    """Capture the background again while the loop runs, asked on ``<p>/<box>/background/capture``
+    (a query: the reply is the BackgroundStatus it started with, or an error that says why not).
+    Unset numbers are the config's ``background.frames`` and ``background.spacing_s``."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    v: int = SCHEMA_VERSION
+    op: Literal["background_capture"] = "background_capture"
+    frames: int | None = Field(None, ge=1, le=BACKGROUND_MAX_FRAMES)
+    spacing_s: float | None = Field(None, ge=0, le=10)
+    # true: the graspers are withdrawn and the frames are taken as they come; false: the tools
+    # the loop detected and reconstructed in each frame set are masked out
+    tools_out: bool = False
 
 
 # -- training sessions (appliance/score/, docs/scoring.md) ------------------------------------

@@ -16,7 +16,8 @@ gets something wrong without a word, the check is here, and the error names the 
 The access control is the daemon's, on its listener (deny by default). Displays may subscribe
 to anything under ``<p>/<box>`` but are sent only views, pose, stats and session, may ask status
 and declare their display token; operators may also put control and session/control (start and
-stop a training session); nobody may put anything else
+stop a training session) and query background/capture (capture the background again); nobody
+may put anything else
 under the box's keys, so no other node can publish a pose or view that a display would take
 for the box's. Behind a router (``mode = "client"``) the daemon sees only the router, so the
 rules belong on the router.
@@ -295,6 +296,8 @@ def _acl(cfg: Zenoh, listen: list[str], base: str | None) -> dict:
     control_rules = [
         rule("operator_puts_control", "ingress", ["put"], ["control", "session/control"]),
         rule("box_takes_control", "egress", ["declare_subscriber"], ["control", "session/control"]),
+        rule("operator_asks_background", "ingress", ["query"], ["background/capture"]),
+        rule("box_answers_background", "egress", ["declare_queryable", "reply"], ["background/capture"]),
     ]
     operators = subjects("operators", acl.operators) if acl.operators else []
     displays = subjects("displays", acl.displays)

@@ -5,7 +5,8 @@ modification time and size; when they have changed and then held for one more lo
 copied in slowly is not read half-written; ``appliance background capture`` renames a finished
 file into place), a thread of its own loads it, so rendering goes on meanwhile, and the next
 ``poll()`` hands the mesh over for the render thread to upload. A file that does not load is
-reported once per version and the old background stays.
+reported once per version and the old background stays. A capture the daemon made itself
+(``pipeline/background_refresh.py``) is handed over with ``offer()``, already loaded.
 """
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ class BackgroundFile:
         self._pending = None              # a changed stamp seen once, waiting to hold
         self._next = time.monotonic() + poll_s
         self._ready: trimesh.Trimesh | None = None
+        self._taken: threading.Event | None = None      # set when an offered mesh is handed over
         self._loading: threading.Thread | None = None
         self._lock = threading.Lock()
         self.reloads = 0
@@ -51,6 +53,9 @@ class BackgroundFile:
         with self._lock:
             if self._ready is not None:
                 mesh, self._ready = self._ready, None
+                if self._taken is not None:
+                    self._taken.set()
+                    self._taken = None
                 return mesh
         now = time.monotonic()
         if self.path is None or now < self._next or (self._loading and self._loading.is_alive()):
@@ -67,6 +72,15 @@ class BackgroundFile:
         self._loading = threading.Thread(target=self._load, name="background-load", daemon=True)
         self._loading.start()
         return None
+
+    def offer(self, mesh: trimesh.Trimesh) -> threading.Event:
+        """Hand ``mesh``, just written to the watched file, to the next ``poll()``; the event is
+        set once it has been handed over. The file as it is now counts as loaded: not read again."""
+        taken = threading.Event()
+        with self._lock:
+            self._ready, self._taken = mesh, taken
+            self._stamp, self._pending = self._now(), None
+        return taken
 
     def _load(self) -> None:
         try:

@@ -43,8 +43,12 @@ def status_line(snap: dict, n_views: int) -> str:
     sync = ""
     if warns:
         sync = f"; SYNC: {warns[0]['text']}" + (f" (+{len(warns) - 1} more)" if len(warns) > 1 else "")
+    bg = snap.get("background") or {}
+    background = ""
+    if bg.get("state") in ("collecting", "reconstructing", "swapping"):
+        background = f"; BACKGROUND {bg['state']} ({bg['elapsed_s']:.0f} s)"
     return (f"{snap['fps']:.1f} frame sets/s{views}, latency {snap['latency']['median_ms']:.0f} ms, "
-            f"L{snap['degrade_level']}, dropped {snap['frames_dropped']}{sync}")
+            f"L{snap['degrade_level']}, dropped {snap['frames_dropped']}{sync}{background}")
 
 
 class SyncLog:
@@ -139,7 +143,7 @@ def run(cfg: ApplianceConfig, duration_s: float | None = None, quiet: bool = Fal
     except (ConfigError, CalibrationError, SourceError) as exc:
         notifier.status(f"not started: {str(exc).splitlines()[0][:200]}")
         raise StartError(str(exc)) from None
-    publisher = None
+    publisher = queries = None
     if publish:
         from appliance.publish.publisher import Publisher
 
@@ -147,6 +151,12 @@ def run(cfg: ApplianceConfig, duration_s: float | None = None, quiet: bool = Fal
                               resolve=cfg.resolve)
         pipeline.publisher = publisher
         publisher.serve_sessions(pipeline.on_session_control)     # training sessions (score/)
+        from appliance.publish.background import BackgroundQueries
+
+        # held until run() returns: a queryable dropped is a queryable undeclared
+        queries = BackgroundQueries(
+            publisher.session, publisher.base, pipeline.on_background, cfg.zenoh.control_rate_hz,
+            cfg.zenoh.control_burst)
 
     def _stop(signum, _frame):
         notifier.stopping(f"stopping on {signal.Signals(signum).name}")
@@ -191,6 +201,7 @@ def run(cfg: ApplianceConfig, duration_s: float | None = None, quiet: bool = Fal
         for s, h in old.items():
             signal.signal(s, h)
         if publisher is not None:
+            log.info("background capture requests: %s", queries.counts())
             publisher.close()
         notifier.close()
     snap = pipeline.status().model_dump()
