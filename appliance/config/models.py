@@ -198,6 +198,9 @@ class Render(Strict):
         "also render each real camera's view with the 3D model over it (the paper's Fig. 6)"))
     jpeg_quality: int = Field(80, ge=10, le=100, description=(
         "JPEG quality of the published views: higher is sharper and more bytes on the network"))
+    only_watched: bool = Field(True, description=(
+        "render and encode a viewpoint (or overlay) only while some display subscribes to it: "
+        "an unwatched view costs its render and JPEG time on the box's cores for nothing"))
     max_viewpoints: int = Field(4, ge=1, le=32, description=(
         "at most this many viewpoints, the configured ones included: a control message naming a "
         "new one beyond it is refused (each costs a render, about 14 ms on 2 cores, and GPU memory)"))

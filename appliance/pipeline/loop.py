@@ -195,10 +195,15 @@ class Pipeline:
     def _render_one(self, item: Processed) -> None:
         level = self.degrader.level
         t0 = time.perf_counter()
-        views = self.novel.render(item.rec, level)
+        only = self._watched()
+        views = self.novel.render(item.rec, level, only=only)
         if self.cfg.render.backprojection and level == 0:
-            views += [(f"overlay-{n}", im) for n, im in
-                      self.novel.backproject(item.rec, list(self.rig.cameras), item.fs.images())]
+            cams = list(self.rig.cameras)
+            read = [only is None or f"overlay-{c.name}" in only for c in cams]
+            if any(read):
+                images = item.fs.images(read)      # an unwatched camera's frame is not even decoded
+                views += [(f"overlay-{n}", im) for n, im in self.novel.backproject(
+                    item.rec, [c for c, r in zip(cams, read) if r], [im for im, r in zip(images, read) if r])]
         t1 = time.perf_counter()
         q = [cv2.IMWRITE_JPEG_QUALITY, self.cfg.render.jpeg_quality]
         for name, img in views:
@@ -221,6 +226,18 @@ class Pipeline:
         self.stats.frame_done((now - item.fs.capture_ns) / 1e6, item.rec.bpe_px,
                               frame_ms > self.cfg.pipeline.budget_ms)
         self.first_done.set()
+
+    def _watched(self) -> set[str] | None:
+        """The views to render this frame set: those a display subscribes to (render.only_watched),
+        or None for all (no Zenoh publisher, as in the benches' in-process runs)."""
+        if not self.cfg.render.only_watched or not isinstance(self.publisher, Publisher):
+            return None
+        names = [vp.name for vp in self.novel.viewpoints]
+        if self.cfg.render.backprojection:
+            names += [f"overlay-{c.name}" for c in self.rig.cameras]
+        only = self.publisher.watched(names)
+        self.stats.unwatched += len(names) - len(only)
+        return only
 
     def _fault(self, stage: str, exc: Exception) -> None:
         msg = f"{stage}: {type(exc).__name__}: {exc}"

@@ -55,6 +55,7 @@ class LoopStats:
         self.no_views_since = time.monotonic()   # since when no view came (None while views come)
         self.warmup = warmup
         self.level = 0
+        self.unwatched = 0              # views not rendered since start: no display subscribed
         self.note = ""
         self._done: collections.deque[float] = collections.deque(maxlen=4096)   # when, for the rate
         self.fps = 0.0
@@ -146,7 +147,7 @@ class LoopStats:
                     "latency": ms(self.latency), "stages": {s: ms(r) for s, r in self.stage.items()},
                     "bpe_px": None if bpe != bpe else round(bpe, 3),
                     "views_missing": dict(self.views_missing), "provider": provider, "note": self.note,
-                    "frames_empty": self.empty,
+                    "frames_empty": self.empty, "views_unwatched": self.unwatched,
                     "views_now": len(self.cameras) - len(self.missing_now),
                     "missing_now": list(self.missing_now),
                     "no_views_s": None if gone_s is None else round(gone_s, 1), "sync": sync}

@@ -281,6 +281,20 @@ class Publisher:
 
     # -- what displays see ---------------------------------------------------------------
 
+    def watched(self, names: list[str]) -> set[str]:
+        """Of the views ``names``, those some subscriber matches now (Zenoh's matching status of
+        each view's publisher, declared here if it was not yet). A view whose status cannot be
+        read counts as watched: rendering one for nobody costs less than a display gone dark."""
+        out = set()
+        for name in names:
+            try:
+                pub = self._views.get(name) or self._declare_view(name)
+                if pub.matching_status.matching:
+                    out.add(name)
+            except (zenoh.ZError, ValueError):
+                out.add(name)
+        return out
+
     def displays(self) -> int:
         """How many displays are there: declared display tokens, or 1 if only anonymous subscribers match.
 

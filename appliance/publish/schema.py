@@ -145,6 +145,7 @@ class StatsMessage(_Msg):
     bpe_px: float | None
     views_missing: dict[str, int]            # per camera, frame sets it was missing from
     provider: str = ""
+    views_unwatched: int = 0                 # views not rendered since start: nobody subscribed (render.only_watched)
     # detect passes since start: "full" (every view whole), "windows" (tracker-guided)
     detector_passes: dict[str, int] = {}
     # control messages since start: "applied", and those refused: "invalid" (not a valid

@@ -181,11 +181,13 @@ class NovelViews:
             self.dropped.append(f"{vp.name}: {why}")
         log.warning("viewpoint %r dropped: %s", vp.name, why, extra=fields(viewpoint=vp.name))
 
-    def render(self, rec: Reconstruction, level: int = 0) -> list[tuple[str, np.ndarray]]:
-        """[(viewpoint name, (H, W, 3) BGR image)] at a degrade level."""
+    def render(self, rec: Reconstruction, level: int = 0,
+               only: set[str] | None = None) -> list[tuple[str, np.ndarray]]:
+        """[(viewpoint name, (H, W, 3) BGR image)] at a degrade level; ``only``: just these
+        viewpoints (None: all)."""
         self._frame += 1
         with self._lock:
-            vps = list(self.viewpoints)
+            vps = [vp for vp in self.viewpoints if only is None or vp.name in only]
         if not vps or (level >= 3 and self._frame % 2):
             return []
         if level >= 1:
