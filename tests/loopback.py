@@ -18,3 +18,12 @@ def wait_until(pred, timeout: float = 3.0, step: float = 0.01) -> bool:
             return True
         time.sleep(step)
     return pred()
+
+
+def listening(port: int) -> bool:
+    """Whether something accepts TCP connections on 127.0.0.1:``port`` now."""
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+            return True
+    except OSError:
+        return False

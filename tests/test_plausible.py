@@ -134,7 +134,7 @@ def test_the_real_recording_through_the_daemon_publishes_no_tool_and_no_bean(cal
     `appliance run` with the shipped model: the model finds beans and graspers on the board in
     every view, and before this their chance matches were published (1.4 beans a pose, some 7 m
     off). The stats' latency is the live one (it read 3 869 680 ms)."""
-    from test_security import free_port, wait_until
+    from loopback import free_port, listening, wait_until
 
     from appliance.config.models import Zenoh
     from appliance.publish.publisher import open_session
@@ -152,7 +152,7 @@ def test_the_real_recording_through_the_daemon_publishes_no_tool_and_no_bean(cal
     poses, stats = [], []
     s = None
     try:
-        assert wait_until(lambda: proc.poll() is not None or _listening(port), 120)
+        assert wait_until(lambda: proc.poll() is not None or listening(port), 120)
         s = open_session(Zenoh(mode="client", listen=[], connect=[f"tcp/127.0.0.1:{port}"]))
         s.declare_subscriber("easyvis/calib/pose", lambda x: poses.append(json.loads(x.payload.to_bytes())))
         s.declare_subscriber("easyvis/calib/stats", lambda x: stats.append(json.loads(x.payload.to_bytes())))
@@ -172,13 +172,3 @@ def test_the_real_recording_through_the_daemon_publishes_no_tool_and_no_bean(cal
     acq = [st["stages"]["acquire"]["median_ms"] for st in stats
            if (st.get("stages") or {}).get("acquire", {}).get("median_ms") is not None]
     assert acq and max(acq) < 2000, acq
-
-
-def _listening(port: int) -> bool:
-    import socket
-
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-            return True
-    except OSError:
-        return False

@@ -9,7 +9,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -24,7 +23,7 @@ from appliance.publish.publisher import open_session
 from appliance.publish.schema import ControlMessage
 from appliance.tools.certs import issue, make_ca
 from appliance.tools.router import load
-from test_security import free_port, wait_until
+from loopback import free_port, listening, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 ROUTER_FILE = REPO / "config" / "or-router.json5"
@@ -121,7 +120,7 @@ def test_two_boxes_and_displays_through_the_router(room):
     procs = [router]
     opened = []
     try:
-        assert wait_until(lambda: _listening(port) or router.poll() is not None, 30), "router did not start"
+        assert wait_until(lambda: listening(port) or router.poll() is not None, 30), "router did not start"
         assert router.poll() is None, _stop(router)
         for box in ("box0", "box1"):
             procs.append(_spawn("run", "--config", str(_box_config(room, port, box)), "--quiet"))
@@ -175,10 +174,3 @@ def test_two_boxes_and_displays_through_the_router(room):
     for err in errs:
         assert "Traceback" not in err, err[-3000:]
 
-
-def _listening(port: int) -> bool:
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-            return True
-    except OSError:
-        return False
