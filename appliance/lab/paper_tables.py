@@ -118,11 +118,9 @@ def markdown(results: dict) -> str:
                 lines.append(f"| {m} | {v} | {ours} | {' / '.join(f'{x:.3f}' for x in PAPER_TABLE2[m][v])} |")
     lines += ["", "| data | train images | S3 ours P / R / mAP50:95 | S3 paper P | S4 ours P / R / mAP50:95 | S4 paper P |",
               "|---|---|---|---|---|---|"]
-    for f in sorted({m["fraction"] for m in models.values() if m["augment"] == "both"}):
-        m = models["M4" if f == 1.0 else f"M4@{f:g}"] if ("M4" if f == 1.0 else f"M4@{f:g}") in models else None
-        if m is None:
-            continue
-        cells = []
+    pruned = sorted((m for m in models.values() if m["augment"] == "both"), key=lambda m: m["fraction"])
+    for m in pruned:
+        f, cells = m["fraction"], []
         for v in ("S3", "S4"):
             p = m["pose"][v]
             paper = dict(zip(PAPER_FRACTIONS, PAPER_PRUNED_PE_P[v])).get(round(f, 2))

@@ -174,14 +174,13 @@ def train(data: Path, run: Path, hours: float = 1.5, epochs: int = 100, imgsz: i
         model = YOLO(str(last))
         model.train(resume=True)
     else:
+        coco = bool(init) and finetune_from_coco(Path(init))
+        if coco and scale != "n":
+            init = sliced_checkpoint(Path(init), run, scale)
         model = YOLO(str(init), task="pose") if init else YOLO(str(model_yaml(run, scale)), task="pose")
         # Ultralytics' optimizer "auto" ignores lr0 (it picks MuSGD at 0.01 for runs this
         # long), so a given lr0 names that same optimizer explicitly for it to take effect.
         extra = {} if lr0 is None else {"lr0": lr0, "optimizer": "MuSGD", "warmup_epochs": 0}
-        coco = bool(init) and finetune_from_coco(Path(init))
-        if coco and scale != "n":
-            init = sliced_checkpoint(Path(init), run, scale)
-            model = YOLO(str(init), task="pose")
         if coco:
             # A COCO start fine-tunes: "auto" would pick MuSGD at 0.01 for a 100-epoch
             # nominal run and warm up for 3 epochs, more than a CPU budget of a few epochs holds.
