@@ -28,7 +28,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from drivers.fake import FakeTrocarArray, clip_frame  # noqa: E402
+from drivers.fake import clip_frame  # noqa: E402
 
 from appliance.config import load_config  # noqa: E402
 from appliance.lab import mine as mining  # noqa: E402
@@ -37,9 +37,8 @@ from appliance.lab.exchange import import_dataset  # noqa: E402
 from appliance.lab.machine import machine  # noqa: E402
 from appliance.lab.mine_truth import model_recall, score_prelabels  # noqa: E402
 from appliance.lab.mix import mix  # noqa: E402
-from appliance.sim.clip import render_clip  # noqa: E402
 from appliance.sim.effects import UNSEEN_EFFECTS, UNSEEN_LOOK  # noqa: E402
-from appliance.tools.record import record  # noqa: E402
+from mine_unseen import recorded  # noqa: E402  (bench/: the unseen clip, recorded)
 
 
 def _config(path: Path, frames: int, seed: int, model: Path):
@@ -48,17 +47,6 @@ def _config(path: Path, frames: int, seed: int, model: Path):
         "source": cfg.source.model_copy(update={"fake": cfg.source.fake.model_copy(update={"clip_frames": frames})}),
         "sim": cfg.sim.model_copy(update={"seed": seed}),
         "detector": cfg.detector.model_copy(update={"model": str(Path(model).resolve())})})
-
-
-def recorded(cfg, config: Path, out: Path, frames: int):
-    """The unseen box's clip for ``cfg`` recorded into ``out``; (clip, bounce)."""
-    clip = render_clip(cfg, frames=frames, look=UNSEEN_LOOK, effects=UNSEEN_EFFECTS, progress=print)
-    f = cfg.source.fake
-    bounce = f.replay == "bounce"
-    source = FakeTrocarArray(clip.cameras, clip.jpegs, fps=f.fps, synced=f.synced, seed=f.seed,
-                             size=(cfg.sim.width, cfg.sim.height), bounce=bounce)
-    record(cfg, config, out, frames=frames, overwrite=True, source=source)
-    return clip, bounce
 
 
 def measured(cfg, session: Path, clip, bounce: bool, keep: int):
@@ -91,7 +79,7 @@ def main() -> int:
 
     t0 = time.monotonic()
     cfg = _config(config, args.frames, args.seed, Path(args.start_onnx))
-    clip, bounce = recorded(cfg, config, out / "session", args.frames)
+    clip, bounce, _ = recorded(cfg, config, out / "session", args.frames, UNSEEN_LOOK, UNSEEN_EFFECTS)
     miner, truths = measured(cfg, out / "session", clip, bounce, args.keep)
     chosen = miner.pick()
     frames = prelabel.read_images(miner, out / "session", {(m.index, v) for m in chosen for v in m.views()})
@@ -116,7 +104,7 @@ def main() -> int:
     train_s = json.loads((run / "train_time.json").read_text())["seconds"]
 
     ecfg = _config(config, args.eval_frames, args.seed + 1, Path(args.start_onnx))
-    eclip, ebounce = recorded(ecfg, config, out / "heldout", args.eval_frames)
+    eclip, ebounce, _ = recorded(ecfg, config, out / "heldout", args.eval_frames, UNSEEN_LOOK, UNSEEN_EFFECTS)
     results = {}
     for name, model in (("before", Path(args.start_onnx)), ("after", after)):
         m, t = measured(_config(config, args.eval_frames, args.seed + 1, model), out / "heldout", eclip, ebounce, 1)

@@ -38,6 +38,17 @@ from appliance.sim.effects import UNSEEN_EFFECTS, UNSEEN_LOOK, UNSEEN_SHAFT_LOOK
 from appliance.tools.record import record  # noqa: E402
 
 
+def recorded(cfg, config: Path, session: Path, frames: int, look=None, effects=None):
+    """The clip of ``cfg`` in ``look`` and ``effects``, recorded into ``session`` by `appliance
+    record`'s code with the fake array as its source; (clip, bounce, the recording's summary)."""
+    clip = render_clip(cfg, frames=frames, look=look, effects=effects, progress=print)
+    f = cfg.source.fake
+    bounce = f.replay == "bounce"
+    source = FakeTrocarArray(clip.cameras, clip.jpegs, fps=f.fps, synced=f.synced, seed=f.seed,
+                             size=(cfg.sim.width, cfg.sim.height), bounce=bounce)
+    return clip, bounce, record(cfg, config, session, frames=frames, overwrite=True, source=source)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=str(REPO / "config" / "box-5cam.toml"))
@@ -55,13 +66,8 @@ def main() -> int:
     look, fx = {"unseen": (UNSEEN_LOOK, UNSEEN_EFFECTS), "unseen-shaft": (UNSEEN_SHAFT_LOOK, UNSEEN_EFFECTS),
                 "default": (None, None)}[args.look]
     t0 = time.monotonic()
-    clip = render_clip(cfg, frames=args.frames, look=look, effects=fx, progress=print)
-    f = cfg.source.fake
-    bounce = f.replay == "bounce"
-    source = FakeTrocarArray(clip.cameras, clip.jpegs, fps=f.fps, synced=f.synced, seed=f.seed,
-                             size=(cfg.sim.width, cfg.sim.height), bounce=bounce)
     session = out / "session"
-    rec = record(cfg, config, session, frames=args.frames, overwrite=True, source=source)
+    clip, bounce, rec = recorded(cfg, config, session, args.frames, look, fx)
     print(f"recorded {rec.frame_sets} frame sets in {time.monotonic() - t0:.0f} s")
 
     t1 = time.monotonic()
