@@ -476,6 +476,24 @@ def test_real_model_in_chunks_equals_one_batch(real, real_model):
                 np.testing.assert_allclose(x.keypoints, y.keypoints, atol=0.05)
 
 
+def test_narrow_calls_run_on_a_one_thread_session_with_the_same_detections(real, real_model):
+    """narrow_calls: a call of at most that many images runs on the one-thread session, a wider
+    one on the configured session (spinning only while it runs), with the same detections as
+    one session for all; the bound buffers belong to the session that made them."""
+    _, frames = _dataset_frames("S4", 3)
+    det = Detector(real_model, threads=2, narrow_calls=2, spin_in_calls=True)
+    assert det.narrow_calls == 2 and det._narrow is not None
+    for ims, session in (([frames[0]], det._narrow), (frames[:2], det._narrow), (frames, det.session)):
+        for _ in range(2):                 # the first call binds the buffers, the second runs them
+            for a_view, b_view in zip(real.detect(ims), det.detect(ims)):
+                assert len(a_view) == len(b_view)
+                for x, y in zip(a_view, b_view):
+                    np.testing.assert_allclose(x.keypoints, y.keypoints, atol=0.05)
+        assert det._bound[("frames", len(ims))][0] is session
+    assert sum(map(len, det.detect(frames))) > 0
+    assert Detector(real_model, threads=1, narrow_calls=2)._narrow is None   # nothing to narrow
+
+
 def test_bench_detector_clip_runs_the_configs_guided_stage():
     """bench detector --clip: the shipped config's tracker-guided stage over the fake clip, frame
     set after frame set (the stock predictor left out here)."""

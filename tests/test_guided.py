@@ -6,6 +6,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from appliance.config import Detector as DetectorConfig
 from appliance.detect.model import Detector
 from appliance.detect.guided import GuidedStage
 from appliance.reconstruct.reconstructor import Reconstruction, ToolEstimate
@@ -393,7 +394,8 @@ def test_defer_full_runs_a_views_whole_frame_after_the_pose(fixed_one, rig):
     if not HEAD_MODEL.is_file():
         pytest.skip(f"no shipped head model at {HEAD_MODEL}")
     det = Detector(fixed_one, window_hw=(256, 320), head_model=HEAD_MODEL)
-    st = GuidedStage(det, rig, full_every=4, staggered=True, pose_every=0, defer_full=True)
+    st = GuidedStage(det, rig, full_every=4, staggered=True, pose_every=0, defer_full=True,
+                     tuning=DetectorConfig(defer_async=False))
     fs = _frames()
     tool = np.array([[5, 0, 10], [-5, 0, 10], [0, 10, 15], [0, 40, 30]], float)
     st.detect_frameset(fs)                         # k = 1: the whole frame everywhere, now
@@ -418,3 +420,35 @@ def test_defer_full_runs_a_views_whole_frame_after_the_pose(fixed_one, rig):
     st.detect_frameset(fs)
     assert st._deferred is None
     assert all(len(st._beans[v]) == 2 for v in range(len(rig)) if read[v])
+
+
+def test_defer_async_runs_the_deferred_whole_frame_beside_the_next_frame_set(fixed_one, rig):
+    """defer_async: observe() hands the deferred whole frame to the worker thread and returns;
+    what it found counts at the next observe(), or before this thread runs a whole pass of its
+    own (the detector's whole-frame batch is not shared between threads)."""
+    from test_head import HEAD as HEAD_MODEL
+
+    if not HEAD_MODEL.is_file():
+        pytest.skip(f"no shipped head model at {HEAD_MODEL}")
+    det = Detector(fixed_one, window_hw=(256, 320), head_model=HEAD_MODEL, narrow_calls=2)
+    st = GuidedStage(det, rig, full_every=4, staggered=True, pose_every=0, defer_full=True)
+    assert st.defer_async                          # config.Detector's default
+    fs = _frames()
+    tool = np.array([[5, 0, 10], [-5, 0, 10], [0, 10, 15], [0, 40, 30]], float)
+    st.detect_frameset(fs)                         # k = 1: the whole frame everywhere
+    st.observe(_rec([tool]))
+    st._beans[2] = []
+    st.detect_frameset(fs)                         # k = 2: view 2's whole frame deferred
+    st.observe(_rec([tool]))                       # ... and now on the worker
+    assert st._deferred is None and st._pending is not None
+    assert st._pending[2] == [2]
+    st._pending[0].result(timeout=30)              # done, but not counted yet
+    assert [d for d in st._beans[2] if d.cls == 1] == []
+    st.detect_frameset(fs)                         # k = 3: view 1's whole frame deferred
+    st.observe(_rec([tool]))                       # view 2's counted, view 1's on the worker
+    assert len([d for d in st._beans[2] if d.cls == 1]) == 2   # the fixed model's two beans
+    assert st._pending is not None and st._pending[2] == [1]
+    st._force_full = True                          # a whole pass here takes the worker's first
+    out = st.detect_frameset(fs)
+    assert st._pending is None and st.full_passes == 2
+    assert all(len([d for d in o if d.cls == 1]) == 2 for o in out)

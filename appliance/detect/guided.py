@@ -81,8 +81,14 @@ class GuidedStage:
         # to follow the tools in those views meanwhile)
         self.defer_full = bool(defer_full) and self.staggered and self.pose_every != 1
         self._deferred: tuple[list, list[int]] | None = None   # (images, views) for observe()
+        # defer_async: observe() hands the deferred whole frames to a worker thread (the other core)
+        # and the next observe() takes what they found: (future, images, views)
+        self.defer_async = self.defer_full and t.defer_async
+        self._pending: tuple | None = None
+        self._worker = None
         self.shaft_mm = t.shaft_point_mm
         self.followed = 0              # head-model-only detections made
+        self.read_again = 0            # of their crops, those read a second time (settle_px)
         self.settle_px = t.follow_settle_px
         self.follow_min_peak = t.follow_min_peak
         self.max_windows = int(max_windows)   # 0: one per tracked tool in every view it is in
@@ -121,7 +127,8 @@ class GuidedStage:
     def counters(self) -> dict[str, int]:
         return model_counters(self.detector, {
             "full": self.full_passes, "windows": self.window_passes, "search": self.search_passes,
-            "views_skipped": self.views_skipped, "followed": self.followed})
+            "views_skipped": self.views_skipped, "followed": self.followed,
+            "read_again": self.read_again})
 
     # -- the schedule ----------------------------------------------------------------------------
     def _searching(self) -> bool:
@@ -183,6 +190,8 @@ class GuidedStage:
         images = self.read(fs)
         whole, full, jobs, follow, read = self._plan_for(fs)
         self._plan = None
+        if whole or (full and not (self.defer_full and self._heads)):   # whole frames here: the worker's first
+            self._take_pending()
         if whole:
             self._unexplained.clear()
             dets = self.detector.detect(images)
@@ -211,6 +220,7 @@ class GuidedStage:
             again = ([[i for i, (d, p) in enumerate(zip(ds, ps))
                        if np.hypot(*(d.keypoints[WRIST] - p)) > self.settle_px]
                       for ds, ps in zip(placed, starts)] if placed else [[] for _ in out])
+            self.read_again += sum(map(len, again))
             both = [o + [placed[v][i] for i in a] for v, (o, a) in enumerate(zip(out, again))]
             self.detector.refine_heads(images, both)
             for v, (o, a) in enumerate(zip(out, again)):
@@ -298,15 +308,26 @@ class GuidedStage:
             self._force_full = True
         return out
 
-    def _whole_frames(self, images, full: list[int]) -> tuple[list[list[Detection]], list[int]]:
+    def _take_pending(self) -> None:
+        """What the worker's deferred whole frames found, counted now (a frame set later than
+        without defer_async), compared with the heads that frame set was planned on."""
+        if self._pending is not None:
+            future, images, full = self._pending
+            self._pending = None
+            self._whole_frames(images, full, future.result())
+
+    def _whole_frames(self, images, full: list[int],
+                      whole: list[list[Detection]] | None = None) -> tuple[list[list[Detection]], list[int]]:
         """The whole frames of the views ``full``: their beans held from now on, the tracked tools
         they found confirmed there, graspers that no tracked tool explains noted (two views'
         agreeing bring a full pass: ``_came_in``). Returns the detections per view and per
-        tracked tool in how many of these views it was found."""
+        tracked tool in how many of these views it was found. ``whole``: their detections, if
+        already run (defer_async)."""
         wh, ww = self.detector.window_hw
         seen = [0] * len(self._heads)
         added = False          # only new unexplained graspers can change what _came_in finds
-        whole = self.detector.detect([im if v in full else None for v, im in enumerate(images)], heads=False)
+        if whole is None:
+            whole = self.detector.detect([im if v in full else None for v, im in enumerate(images)], heads=False)
         for v in full:
             if images[v] is None:
                 continue
@@ -377,10 +398,18 @@ class GuidedStage:
     def observe(self, rec) -> None:
         """The deferred whole frames of this frame set (``defer_full``), then the next frame
         set's windows and crops placed from this one's (tracked) tools."""
+        self._take_pending()
         if self._deferred is not None:
             images, full = self._deferred
             self._deferred = None
-            self._whole_frames(images, full)   # compared with the heads this frame set was planned on
+            if self.defer_async:
+                if self._worker is None:
+                    from concurrent.futures import ThreadPoolExecutor
+                    self._worker = ThreadPoolExecutor(1, thread_name_prefix="deferred-whole")
+                frames = [im if v in full else None for v, im in enumerate(images)]
+                self._pending = (self._worker.submit(self.detector.detect, frames, heads=False), images, full)
+            else:
+                self._whole_frames(images, full)   # compared with the heads this frame set was planned on
         heads, axes, confirmed = [], [], []
         V = len(self.rig)
         for tool in rec.tools:
@@ -395,11 +424,11 @@ class GuidedStage:
             centre[off] = np.nan
             if any(self._same_tool(centre, h) for h in heads):
                 continue
+            old = [i for i, h in enumerate(self._heads) if self._same_tool(centre, h)]
             heads.append(centre)
             axes.append(self._axis_px(tool, off))
             # a tool tracked before keeps its confirmations; a new one, or any after a whole
             # pass, was just found by the pose model
-            old = [i for i, h in enumerate(self._heads) if self._same_tool(centre, h)]
             fresh = not old or self._since_full == 0
             confirmed.append(np.full(V, self._k) if fresh else self._confirmed[old[0]].copy())
         if len(heads) < len(self._heads) or (self._heads and not heads):

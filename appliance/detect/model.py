@@ -140,10 +140,11 @@ class Detector:
                  refine: bool = False, refine_min_score: float | None = None,
                  refine_max_per_view: int = 4, window_hw: tuple[int, int] | None = None,
                  max_batch: int = 0, head_model: str | Path | None = None,
-                 head_kpt_conf: float = 0.3) -> None:
+                 head_kpt_conf: float = 0.3, narrow_calls: int = 0, head_threads: int = 0,
+                 spin_in_calls: bool = False) -> None:
         self.path = Path(model)
         # the grasper head model (head.py): wrist and jaw tips again from a turned native crop
-        self.head = HeadModel(head_model, list(providers), int(threads)) if head_model else None
+        self.head = HeadModel(head_model, list(providers), int(head_threads or threads)) if head_model else None
         self.head_kpt_conf = float(head_kpt_conf)
         self.head_refined = 0
         self.max_batch = int(max_batch)  # 0: all views in one call
@@ -164,7 +165,7 @@ class Detector:
         trt = "TensorrtExecutionProvider" in providers and \
             "TensorrtExecutionProvider" in ort.get_available_providers()
         self.session = make_session(self.path, ["CPUExecutionProvider"] if trt else providers,
-                                     int(threads), spin)
+                                     int(threads), spin or spin_in_calls, stop_spinning=spin_in_calls)
         self.info = info = read_model_info(self.session, self.path)
         if info.kpt_shape != tuple(kpt_shape):
             raise ModelError(f"{self.path}: model has kpt_shape {list(info.kpt_shape)}, the appliance needs "
@@ -186,6 +187,10 @@ class Detector:
             self.session = make_session(self.path, providers, int(threads), spin,
                                          trt_shape=(info.input_name, max_views, self.input_hw))
         self.provider = self.session.get_providers()[0]
+        # calls of at most narrow_calls images (a staggered view, a window or two) on a one-thread
+        # CPU session: there a second pool thread that does not spin only adds a wake-up per op
+        self.narrow_calls = int(narrow_calls) if self.provider == "CPUExecutionProvider" and threads > 1 else 0
+        self._narrow = make_session(self.path, ["CPUExecutionProvider"], 1, False) if self.narrow_calls else None
         self.names = info.names
         self.nk = info.kpt_shape[0]
         self.rejected: Counter[str] = Counter()
@@ -205,7 +210,8 @@ class Detector:
                    iou_threshold=cfg.iou_threshold, threads=cfg.threads, refine=cfg.refine,
                    window_hw=tuple(cfg.window) if cfg.window else None, max_batch=cfg.max_batch,
                    head_model=resolve(cfg.head_model) if cfg.head_model else None,
-                   head_kpt_conf=cfg.kpt_conf_threshold,
+                   head_kpt_conf=cfg.kpt_conf_threshold, narrow_calls=cfg.narrow_calls,
+                   head_threads=cfg.head_threads, spin_in_calls=cfg.spin_in_calls,
                    **({"input_hw": tuple(cfg.input)} if cfg.input else {}), **kwargs)
 
     def __repr__(self) -> str:
@@ -381,18 +387,19 @@ class Detector:
         bound = self._bound.get((key, n))
         if bound is None:
             # First time with n views: learn the output shape, then bind input and output buffers
-            # so later calls neither allocate nor copy.
-            out = self.session.run([self._output], {self.info.input_name: batch})[0]
-            binding = self.session.io_binding()
+            # so later calls neither allocate nor copy (on the session that n images take).
+            session = self._narrow if n <= self.narrow_calls else self.session
+            out = session.run([self._output], {self.info.input_name: batch})[0]
+            binding = session.io_binding()
             buf = np.empty_like(out)
             # The OrtValues wrap the numpy memory (no copy); keep them alive with the binding.
             values = (ort.OrtValue.ortvalue_from_numpy(batch), ort.OrtValue.ortvalue_from_numpy(buf))
             binding.bind_ortvalue_input(self.info.input_name, values[0])
             binding.bind_ortvalue_output(self._output, values[1])
-            self._bound[(key, n)] = (binding, buf, values)
+            self._bound[(key, n)] = (session, binding, buf, values)
             return out
-        binding, buf, _ = bound
-        self.session.run_with_iobinding(binding)
+        session, binding, buf, _ = bound
+        session.run_with_iobinding(binding)
         return buf
 
     def decode(self, pred: np.ndarray, frame_hw: tuple[int, int]) -> list[Detection]:

@@ -1,0 +1,153 @@
+"""The guided detect stage's speed levers, side by side in one run, with what each does to the
+published 3D: the config's stage as the daemon runs it (tracker-guided, the head model, the
+deferred whole frames) on the fake array's clip, one variant of ``[detector]`` per row, and the
+stock Ultralytics predictor on the same frame sets (where ultralytics is importable: run it from
+the training venv). All rows take the clip in the same blocks of frame sets, in turn, so they
+see the same machine load.
+
+    .venv-train/bin/python bench/guided_levers.py [--sets 300] [-c config/box-5cam.toml] [--variants a,b]
+
+Per row: the stage's mean, median and p99 ms a frame set (detect_frameset and observe, not the
+reconstruction), its CPU ms (process time, all threads), the crops the head model read twice,
+and the published wrist and jaw medians (mm) against the simulator's truth.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from appliance.config import load_config  # noqa: E402
+from appliance.lab.bench_detector import _stock  # noqa: E402
+from appliance.lab.eval_reconstruction import pose_errors, pose_medians, score_poses  # noqa: E402
+from appliance.lab.machine import cpu_model  # noqa: E402
+from appliance.pipeline.build import build_detector, build_rig  # noqa: E402
+from appliance.reconstruct.reconstructor import Reconstructor  # noqa: E402
+from appliance.reconstruct.track import Tracker  # noqa: E402
+from appliance.sim.clip import render_clip  # noqa: E402
+
+# name -> the [detector] fields it changes from the config's. "before": this bench's starting
+# point (one two-thread session for every call and the head model, a followed crop read twice
+# when its wrist moved more than 4 px, the deferred whole frames in observe()); "never": no crop
+# read twice (follow_settle_px); "worker": the deferred whole frames beside the next frame set
+# (defer_async); "narrow": calls of 1-2 images on a one-thread session; "head1": the head model
+# on one thread; "spin": the pool spins while a wide call runs.
+BEFORE = {"narrow_calls": 0, "head_threads": 0, "spin_in_calls": False, "defer_async": False,
+          "follow_settle_px": 4.0}
+VARIANTS = {
+    "before": BEFORE,
+    "never": {**BEFORE, "follow_settle_px": 1000.0},
+    "head1": {**BEFORE, "head_threads": 1},
+    "narrow+head1": {**BEFORE, "narrow_calls": 2, "head_threads": 1},
+    "worker": {**BEFORE, "defer_async": True},
+    "worker+never": {**BEFORE, "defer_async": True, "follow_settle_px": 1000.0},
+    "worker+never+narrow+head1 (shipped)": {},
+    "shipped+spin": {"spin_in_calls": True},
+}
+
+
+class _Set:
+    def __init__(self, ims):
+        self.images = lambda: ims
+
+
+class _Row:
+    """One variant's stage, reconstruction and tracker, carried through the clip."""
+
+    def __init__(self, cfg, clip, rig, overrides: dict):
+        det = cfg.detector.model_copy(update={"type": "onnx", **overrides})
+        self.cfg = cfg.model_copy(update={"detector": det})
+        self.stage = build_detector(self.cfg, clip, rig)
+        self.rec, self.tracker = Reconstructor.from_config(rig, self.cfg), Tracker.from_config(self.cfg)
+        self.ms, self.cpu, self.err = [], [], pose_errors()
+
+    def step(self, i: int, ims, fps: float, truth) -> None:
+        c0, t0 = time.process_time(), time.perf_counter()
+        dets = self.stage.detect_frameset(_Set(ims))
+        t1, c1 = time.perf_counter(), time.process_time()
+        out = self.tracker.update(self.rec(dets, self.tracker.priors()), i / fps)
+        t2, c2 = time.perf_counter(), time.process_time()
+        self.stage.observe(out)
+        t3, c3 = time.perf_counter(), time.process_time()
+        self.ms.append((t1 - t0 + t3 - t2) * 1e3)
+        self.cpu.append((c1 - c0 + c3 - c2) * 1e3)
+        score_poses(out, truth, self.err)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", "-c", default=str(REPO / "config" / "box-5cam.toml"))
+    p.add_argument("--sets", type=int, default=300)
+    p.add_argument("--block", type=int, default=30)
+    p.add_argument("--variants", default="", help="comma-separated names (default: all)")
+    p.add_argument("--out", default="")
+    args = p.parse_args()
+    cfg = load_config(args.config)
+    names = [n for n in VARIANTS if not args.variants or n in args.variants.split(",")]
+    clip = render_clip(cfg, frames=args.sets)
+    rig = build_rig(cfg)
+    rows = {n: _Row(cfg, clip, rig, VARIANTS[n]) for n in names}
+    first = [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in clip.jpegs[0]]
+    det = rows[names[0]].stage.detector
+    stock, why = _stock(cfg.resolve(cfg.detector.model), first, tuple(det.input_hw),
+                        cfg.detector.conf_threshold, cfg.detector.iou_threshold)
+    for _ in range(10):
+        stock and stock(first)
+    stock_ms, stock_cpu = [], []
+    sets = min(args.sets, len(clip.jpegs))
+    load0 = __import__("os").getloadavg()[0]
+    for start in range(0, sets, args.block):
+        idx = range(start, min(start + args.block, sets))
+        frames = {i: [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in clip.jpegs[i]] for i in idx}
+        for row in rows.values():
+            time.sleep(0.2)
+            for i in idx:
+                row.step(i, frames[i], clip.fps, clip.truths[i])
+        if stock:
+            time.sleep(0.2)
+            for i in idx:
+                c0, t0 = time.process_time(), time.perf_counter()
+                stock(frames[i])
+                stock_ms.append((time.perf_counter() - t0) * 1e3)
+                stock_cpu.append((time.process_time() - c0) * 1e3)
+    skip = 10          # the first frame sets search for the tool: every view's whole frame
+    result = {"config": args.config, "sets": sets, "cpu": cpu_model(), "load_before": load0,
+              "load_after": __import__("os").getloadavg()[0], "rows": {}}
+    print(f"guided stage levers: {args.config}, {sets} frame sets of {len(rig)} views, {cpu_model()}, "
+          f"load {load0:.2f}")
+    print(f"{'':<44}{'mean':>7}{'median':>8}{'p99':>7}{'CPU':>7}{'x stock':>9}{'again':>7}{'wrist':>7}{'jaw':>6}")
+    sm = float(np.mean(stock_ms[skip:])) if stock_ms else None
+    for n, row in rows.items():
+        a, c = np.asarray(row.ms[skip:]), np.asarray(row.cpu[skip:])
+        med = pose_medians(row.err)
+        r = {"mean_ms": float(a.mean()), "median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)),
+             "cpu_mean_ms": float(c.mean()), "counters": row.stage.counters(),
+             "wrist_mm": med["wrist_median"], "jaw_mm": med["jaw_median"], "tool_poses": med["tool_poses"]}
+        r["x_stock"] = sm / r["mean_ms"] if sm else None
+        result["rows"][n] = r
+        xs = f"{r['x_stock']:9.2f}" if sm else f"{'-':>9}"
+        print(f"{n:<44}{r['mean_ms']:7.2f}{r['median_ms']:8.2f}{r['p99_ms']:7.2f}{r['cpu_mean_ms']:7.2f}{xs}"
+              f"{r['counters'].get('read_again', 0):7d}{r['wrist_mm']:7.2f}{r['jaw_mm']:6.2f}")
+    if stock_ms:
+        a, c = np.asarray(stock_ms[skip:]), np.asarray(stock_cpu[skip:])
+        result["stock"] = {"mean_ms": float(a.mean()), "median_ms": float(np.median(a)), "cpu_mean_ms": float(c.mean())}
+        print(f"{'stock predict(), every view whole':<44}{a.mean():7.2f}{np.median(a):8.2f}"
+              f"{np.percentile(a, 99):7.2f}{c.mean():7.2f}")
+    else:
+        result["stock"] = why
+        print(why)
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
