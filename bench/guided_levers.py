@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -37,20 +38,18 @@ from appliance.sim.clip import render_clip  # noqa: E402
 # name -> the [detector] fields it changes from the config's. "before": this bench's starting
 # point (one two-thread session for every call and the head model, a followed crop read twice
 # when its wrist moved more than 4 px, the deferred whole frames in observe()); "never": no crop
-# read twice (follow_settle_px); "worker": the deferred whole frames beside the next frame set
-# (defer_async); "narrow": calls of 1-2 images on a one-thread session; "head1": the head model
-# on one thread; "spin": the pool spins while a wide call runs.
-BEFORE = {"narrow_calls": 0, "head_threads": 0, "spin_in_calls": False, "defer_async": False,
+# read twice (follow_settle_px); "worker": the deferred whole frames on a worker thread beside
+# the reconstruction (defer_async); "narrow": calls of 1-2 images
+# on a one-thread session and the head model on one thread.
+BEFORE = {"narrow_calls": 0, "head_threads": 0, "defer_async": False,
           "follow_settle_px": 4.0}
 VARIANTS = {
     "before": BEFORE,
     "never": {**BEFORE, "follow_settle_px": 1000.0},
-    "head1": {**BEFORE, "head_threads": 1},
-    "narrow+head1": {**BEFORE, "narrow_calls": 2, "head_threads": 1},
+    "never+narrow": {**BEFORE, "follow_settle_px": 1000.0, "narrow_calls": 2, "head_threads": 1},
     "worker": {**BEFORE, "defer_async": True},
     "worker+never": {**BEFORE, "defer_async": True, "follow_settle_px": 1000.0},
-    "worker+never+narrow+head1 (shipped)": {},
-    "shipped+spin": {"spin_in_calls": True},
+    "shipped": {},
 }
 
 
@@ -88,10 +87,52 @@ def main() -> int:
     p.add_argument("--sets", type=int, default=300)
     p.add_argument("--block", type=int, default=30)
     p.add_argument("--variants", default="", help="comma-separated names (default: all)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0],
+                   help="the simulator's seeds ([sim] seed: the task's motion), a clip each, one after the other")
     p.add_argument("--out", default="")
     args = p.parse_args()
-    cfg = load_config(args.config)
+    base = load_config(args.config)
     names = [n for n in VARIANTS if not args.variants or n in args.variants.split(",")]
+    runs = [run(base.model_copy(update={"sim": base.sim.model_copy(update={"seed": seed})}), names, args)
+            for seed in args.seeds]
+    result = {"config": args.config, "sets": args.sets, "seeds": args.seeds, "cpu": cpu_model(), "runs": runs}
+    print(f"guided stage levers: {args.config}, {len(args.seeds)} clip(s) of {args.sets} frame sets, {cpu_model()}, "
+          f"load {runs[0]['load_before']:.2f} -> {runs[-1]['load_after']:.2f}")
+    print(f"{'':<40}{'mean':>7}{'median':>8}{'p99':>7}{'CPU':>7}{'x stock':>9}{'again':>7}{'poses':>7}"
+          f"{'wrist':>7}{'jaw':>6}")
+    for n in names:
+        rows = [r["rows"][n] for r in runs]
+        ms = np.concatenate([r["ms"] for r in rows])
+        sm = np.concatenate([r["stock_ms"] for r in runs]) if all(r["stock_ms"] is not None for r in runs) else None
+        err = {k: sum((r["err"][k] for r in rows), []) for k in rows[0]["err"]}
+        med = pose_medians(err)
+        xs = f"{sm.mean() / ms.mean():9.2f}" if sm is not None else f"{'-':>9}"
+        cpu = np.mean([r["cpu_mean_ms"] for r in rows])
+        result.setdefault("summary", {})[n] = {
+            "mean_ms": float(ms.mean()), "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
+            "cpu_mean_ms": float(cpu), "x_stock": float(sm.mean() / ms.mean()) if sm is not None else None,
+            "read_again": sum(r["counters"].get("read_again", 0) for r in rows), **med}
+        print(f"{n:<40}{ms.mean():7.2f}{np.median(ms):8.2f}{np.percentile(ms, 99):7.2f}{cpu:7.2f}{xs}"
+              f"{sum(r['counters'].get('read_again', 0) for r in rows):7d}{med['tool_poses']:7d}"
+              f"{med['wrist_median']:7.2f}{med['jaw_median']:6.2f}")
+    if runs[0]["stock_ms"] is not None:
+        sm = np.concatenate([r["stock_ms"] for r in runs])
+        print(f"{'stock predict(), every view whole':<40}{sm.mean():7.2f}{np.median(sm):8.2f}{np.percentile(sm, 99):7.2f}"
+              f"{np.mean([r['stock_cpu_mean_ms'] for r in runs]):7.2f}")
+    else:
+        print(runs[0]["stock"])
+    if args.out:
+        for r in runs:      # the per-frame-set lists stay out of the file
+            r.pop("stock_ms")
+            for row in r["rows"].values():
+                row.pop("ms"), row.pop("err")
+        Path(args.out).write_text(json.dumps(result, indent=2))
+    return 0
+
+
+def run(cfg, names: list[str], args) -> dict:
+    """One clip (the config's sim seed): every variant and the stock predictor in turn, block by
+    block. Per variant its frame-set times (ms, past the first frame sets' search) and pose errors."""
     clip = render_clip(cfg, frames=args.sets)
     rig = build_rig(cfg)
     rows = {n: _Row(cfg, clip, rig, VARIANTS[n]) for n in names}
@@ -103,7 +144,7 @@ def main() -> int:
         stock and stock(first)
     stock_ms, stock_cpu = [], []
     sets = min(args.sets, len(clip.jpegs))
-    load0 = __import__("os").getloadavg()[0]
+    load0 = os.getloadavg()[0]
     for start in range(0, sets, args.block):
         idx = range(start, min(start + args.block, sets))
         frames = {i: [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in clip.jpegs[i]] for i in idx}
@@ -119,34 +160,13 @@ def main() -> int:
                 stock_ms.append((time.perf_counter() - t0) * 1e3)
                 stock_cpu.append((time.process_time() - c0) * 1e3)
     skip = 10          # the first frame sets search for the tool: every view's whole frame
-    result = {"config": args.config, "sets": sets, "cpu": cpu_model(), "load_before": load0,
-              "load_after": __import__("os").getloadavg()[0], "rows": {}}
-    print(f"guided stage levers: {args.config}, {sets} frame sets of {len(rig)} views, {cpu_model()}, "
-          f"load {load0:.2f}")
-    print(f"{'':<44}{'mean':>7}{'median':>8}{'p99':>7}{'CPU':>7}{'x stock':>9}{'again':>7}{'wrist':>7}{'jaw':>6}")
-    sm = float(np.mean(stock_ms[skip:])) if stock_ms else None
+    out = {"seed": cfg.sim.seed, "load_before": load0, "load_after": os.getloadavg()[0], "rows": {},
+           "stock_ms": np.asarray(stock_ms[skip:]) if stock else None, "stock": why,
+           "stock_cpu_mean_ms": float(np.mean(stock_cpu[skip:])) if stock else None}
     for n, row in rows.items():
-        a, c = np.asarray(row.ms[skip:]), np.asarray(row.cpu[skip:])
-        med = pose_medians(row.err)
-        r = {"mean_ms": float(a.mean()), "median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)),
-             "cpu_mean_ms": float(c.mean()), "counters": row.stage.counters(),
-             "wrist_mm": med["wrist_median"], "jaw_mm": med["jaw_median"], "tool_poses": med["tool_poses"]}
-        r["x_stock"] = sm / r["mean_ms"] if sm else None
-        result["rows"][n] = r
-        xs = f"{r['x_stock']:9.2f}" if sm else f"{'-':>9}"
-        print(f"{n:<44}{r['mean_ms']:7.2f}{r['median_ms']:8.2f}{r['p99_ms']:7.2f}{r['cpu_mean_ms']:7.2f}{xs}"
-              f"{r['counters'].get('read_again', 0):7d}{r['wrist_mm']:7.2f}{r['jaw_mm']:6.2f}")
-    if stock_ms:
-        a, c = np.asarray(stock_ms[skip:]), np.asarray(stock_cpu[skip:])
-        result["stock"] = {"mean_ms": float(a.mean()), "median_ms": float(np.median(a)), "cpu_mean_ms": float(c.mean())}
-        print(f"{'stock predict(), every view whole':<44}{a.mean():7.2f}{np.median(a):8.2f}"
-              f"{np.percentile(a, 99):7.2f}{c.mean():7.2f}")
-    else:
-        result["stock"] = why
-        print(why)
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=2))
-    return 0
+        out["rows"][n] = {"ms": np.asarray(row.ms[skip:]), "cpu_mean_ms": float(np.mean(row.cpu[skip:])),
+                          "counters": row.stage.counters(), "err": row.err}
+    return out
 
 
 if __name__ == "__main__":

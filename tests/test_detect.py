@@ -478,10 +478,10 @@ def test_real_model_in_chunks_equals_one_batch(real, real_model):
 
 def test_narrow_calls_run_on_a_one_thread_session_with_the_same_detections(real, real_model):
     """narrow_calls: a call of at most that many images runs on the one-thread session, a wider
-    one on the configured session (spinning only while it runs), with the same detections as
+    one on the configured session, with the same detections as
     one session for all; the bound buffers belong to the session that made them."""
     _, frames = _dataset_frames("S4", 3)
-    det = Detector(real_model, threads=2, narrow_calls=2, spin_in_calls=True)
+    det = Detector(real_model, threads=2, narrow_calls=2)
     assert det.narrow_calls == 2 and det._narrow is not None
     for ims, session in (([frames[0]], det._narrow), (frames[:2], det._narrow), (frames, det.session)):
         for _ in range(2):                 # the first call binds the buffers, the second runs them

@@ -422,10 +422,9 @@ def test_defer_full_runs_a_views_whole_frame_after_the_pose(fixed_one, rig):
     assert all(len(st._beans[v]) == 2 for v in range(len(rig)) if read[v])
 
 
-def test_defer_async_runs_the_deferred_whole_frame_beside_the_next_frame_set(fixed_one, rig):
-    """defer_async: observe() hands the deferred whole frame to the worker thread and returns;
-    what it found counts at the next observe(), or before this thread runs a whole pass of its
-    own (the detector's whole-frame batch is not shared between threads)."""
+def test_defer_async_starts_the_deferred_whole_frame_on_a_worker_and_counts_it_in_observe(fixed_one, rig):
+    """defer_async: the deferred whole frame starts on the worker thread as soon as it is
+    deferred (beside the reconstruction) and counts where it would without: in observe()."""
     from test_head import HEAD as HEAD_MODEL
 
     if not HEAD_MODEL.is_file():
@@ -438,17 +437,13 @@ def test_defer_async_runs_the_deferred_whole_frame_beside_the_next_frame_set(fix
     st.detect_frameset(fs)                         # k = 1: the whole frame everywhere
     st.observe(_rec([tool]))
     st._beans[2] = []
-    st.detect_frameset(fs)                         # k = 2: view 2's whole frame deferred
-    st.observe(_rec([tool]))                       # ... and now on the worker
-    assert st._deferred is None and st._pending is not None
-    assert st._pending[2] == [2]
-    st._pending[0].result(timeout=30)              # done, but not counted yet
-    assert [d for d in st._beans[2] if d.cls == 1] == []
-    st.detect_frameset(fs)                         # k = 3: view 1's whole frame deferred
-    st.observe(_rec([tool]))                       # view 2's counted, view 1's on the worker
+    out = st.detect_frameset(fs)                   # k = 2: view 2's whole frame, on the worker
+    assert [d for d in out[2] if d.cls == 1] == []  # not in this frame set's detections
+    assert st._deferred is None and st._pending is not None and st._pending[2] == [2]
+    assert st._pending[0].result(timeout=30) is not None
+    assert [d for d in st._beans[2] if d.cls == 1] == []      # done, not counted yet
+    st.observe(_rec([tool]))                       # the pose is out: now it counts
+    assert st._pending is None
     assert len([d for d in st._beans[2] if d.cls == 1]) == 2   # the fixed model's two beans
-    assert st._pending is not None and st._pending[2] == [1]
-    st._force_full = True                          # a whole pass here takes the worker's first
-    out = st.detect_frameset(fs)
-    assert st._pending is None and st.full_passes == 2
-    assert all(len([d for d in o if d.cls == 1]) == 2 for o in out)
+    assert GuidedStage(Detector(fixed_one, window_hw=(256, 320), head_model=HEAD_MODEL, refine=True), rig,
+                       full_every=4, staggered=True, pose_every=0, defer_full=True).defer_async is False

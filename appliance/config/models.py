@@ -36,11 +36,9 @@ class Detector(Strict):
         "second, one-thread session: two threads that do not spin are slower there (a wake-up per "
         "op) and take the other core; 0: one session for all"))
     head_threads: int = Field(1, ge=0, le=64, description=(
-        "ONNX Runtime threads of the head model: its 96x96 crops run as fast on one as on two and "
-        "leave the other core to the loop; 0: detector.threads"))
-    spin_in_calls: bool = Field(False, description=(
-        "the pose model's pool threads busy-wait between ops while a call of more than "
-        "narrow_calls images runs, and stop when it returns (faster calls, more CPU)"))
+        "ONNX Runtime threads of the head model: on one the daemon spends less CPU a frame set at "
+        "the same latency (the other core runs decode, render and the deferred whole frames); "
+        "0: detector.threads"))
     max_batch: int = Field(0, ge=0, le=64, description=(
         "at most this many images per inference call (0: all views in one); ONNX Runtime keeps "
         "the largest call's activations, so 5 caps that memory at a 5-view frame set's"))
@@ -73,8 +71,8 @@ class Detector(Strict):
         "pose is published (the head model follows the tool there meanwhile), taking it off the "
         "latency"))
     defer_async: bool = Field(True, description=(
-        "with defer_full: the deferred whole frames run on a worker thread (the other core) beside "
-        "the next frame set's detection, and count from the frame set after that"))
+        "with defer_full: the deferred whole frames start on a worker thread (the other core) "
+        "when deferred, beside the reconstruction, and count as without it"))
     shaft_point_mm: float = Field(30.0, gt=0, description=(
         "how far up the shaft the image's shaft axis point is placed from the wrist, mm"))
     follow_settle_px: float = Field(4.0, ge=0, description=(

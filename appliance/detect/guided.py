@@ -81,9 +81,11 @@ class GuidedStage:
         # to follow the tools in those views meanwhile)
         self.defer_full = bool(defer_full) and self.staggered and self.pose_every != 1
         self._deferred: tuple[list, list[int]] | None = None   # (images, views) for observe()
-        # defer_async: observe() hands the deferred whole frames to a worker thread (the other core)
-        # and the next observe() takes what they found: (future, images, views)
-        self.defer_async = self.defer_full and t.defer_async
+        # defer_async: the deferred whole frames start on a worker thread (the other core) as soon
+        # as they are deferred, beside the reconstruction, and observe() takes what they found:
+        # (future, images, views)
+        # (not with the refine pass: its windows would share the detector's window batch)
+        self.defer_async = self.defer_full and t.defer_async and not detector.refine
         self._pending: tuple | None = None
         self._worker = None
         self.shaft_mm = t.shaft_point_mm
@@ -190,8 +192,7 @@ class GuidedStage:
         images = self.read(fs)
         whole, full, jobs, follow, read = self._plan_for(fs)
         self._plan = None
-        if whole or (full and not (self.defer_full and self._heads)):   # whole frames here: the worker's first
-            self._take_pending()
+        self._take_pending()            # one observe() did not take (none in the daemon's order)
         if whole:
             self._unexplained.clear()
             dets = self.detector.detect(images)
@@ -208,6 +209,13 @@ class GuidedStage:
         self.views_skipped += read.count(False)
         if self.defer_full and full and self._heads:   # searching needs its whole frames now
             self._deferred = ([im if v in full else None for v, im in enumerate(images)], full)
+            if self.defer_async:
+                if self._worker is None:
+                    from concurrent.futures import ThreadPoolExecutor
+                    self._worker = ThreadPoolExecutor(1, thread_name_prefix="deferred-whole")
+                self._pending = (self._worker.submit(self.detector.detect, self._deferred[0], heads=False),
+                                 *self._deferred)
+                self._deferred = None
             full = []
         out = self._windows(images, full, jobs)
         for v, r in enumerate(read):      # a view not read keeps its beans, not its graspers
@@ -309,8 +317,8 @@ class GuidedStage:
         return out
 
     def _take_pending(self) -> None:
-        """What the worker's deferred whole frames found, counted now (a frame set later than
-        without defer_async), compared with the heads that frame set was planned on."""
+        """What the worker's deferred whole frames found, counted where they would have run without
+        defer_async (observe), compared with the heads that frame set was planned on."""
         if self._pending is not None:
             future, images, full = self._pending
             self._pending = None
@@ -402,14 +410,7 @@ class GuidedStage:
         if self._deferred is not None:
             images, full = self._deferred
             self._deferred = None
-            if self.defer_async:
-                if self._worker is None:
-                    from concurrent.futures import ThreadPoolExecutor
-                    self._worker = ThreadPoolExecutor(1, thread_name_prefix="deferred-whole")
-                frames = [im if v in full else None for v, im in enumerate(images)]
-                self._pending = (self._worker.submit(self.detector.detect, frames, heads=False), images, full)
-            else:
-                self._whole_frames(images, full)   # compared with the heads this frame set was planned on
+            self._whole_frames(images, full)   # compared with the heads this frame set was planned on
         heads, axes, confirmed = [], [], []
         V = len(self.rig)
         for tool in rec.tools:

@@ -140,8 +140,7 @@ class Detector:
                  refine: bool = False, refine_min_score: float | None = None,
                  refine_max_per_view: int = 4, window_hw: tuple[int, int] | None = None,
                  max_batch: int = 0, head_model: str | Path | None = None,
-                 head_kpt_conf: float = 0.3, narrow_calls: int = 0, head_threads: int = 0,
-                 spin_in_calls: bool = False) -> None:
+                 head_kpt_conf: float = 0.3, narrow_calls: int = 0, head_threads: int = 0) -> None:
         self.path = Path(model)
         # the grasper head model (head.py): wrist and jaw tips again from a turned native crop
         self.head = HeadModel(head_model, list(providers), int(head_threads or threads)) if head_model else None
@@ -165,7 +164,7 @@ class Detector:
         trt = "TensorrtExecutionProvider" in providers and \
             "TensorrtExecutionProvider" in ort.get_available_providers()
         self.session = make_session(self.path, ["CPUExecutionProvider"] if trt else providers,
-                                     int(threads), spin or spin_in_calls, stop_spinning=spin_in_calls)
+                                     int(threads), spin)
         self.info = info = read_model_info(self.session, self.path)
         if info.kpt_shape != tuple(kpt_shape):
             raise ModelError(f"{self.path}: model has kpt_shape {list(info.kpt_shape)}, the appliance needs "
@@ -211,7 +210,7 @@ class Detector:
                    window_hw=tuple(cfg.window) if cfg.window else None, max_batch=cfg.max_batch,
                    head_model=resolve(cfg.head_model) if cfg.head_model else None,
                    head_kpt_conf=cfg.kpt_conf_threshold, narrow_calls=cfg.narrow_calls,
-                   head_threads=cfg.head_threads, spin_in_calls=cfg.spin_in_calls,
+                   head_threads=cfg.head_threads,
                    **({"input_hw": tuple(cfg.input)} if cfg.input else {}), **kwargs)
 
     def __repr__(self) -> str:

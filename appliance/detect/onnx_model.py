@@ -87,10 +87,8 @@ def read_model_info(session, path: Path) -> ModelInfo:
 
 
 def make_session(path: Path, providers: Sequence[str], threads: int, spin: bool,
-                  trt_shape: tuple[str, int, tuple[int, int]] | None = None, stop_spinning: bool = False):
-    """An ONNX Runtime session on the providers of ``providers`` that are present, in that order.
-    ``spin``: idle pool threads busy-wait between ops; ``stop_spinning`` as well: and stop as soon
-    as a call returns (so they spin only while a call runs)."""
+                  trt_shape: tuple[str, int, tuple[int, int]] | None = None):
+    """An ONNX Runtime session on the providers of ``providers`` that are present, in that order."""
     ort = onnxruntime()                 # telemetry off, its logger quiet (detect/runtime.py)
 
     if not path.is_file():
@@ -125,8 +123,6 @@ def make_session(path: Path, providers: Sequence[str], threads: int, spin: bool,
         # Idle pool threads otherwise busy-wait after each op; on 2 cores shared with capture and
         # rendering that spinning costs more than it saves (measured: bench detector --ablation).
         opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    elif stop_spinning:
-        opts.add_session_config_entry("session.force_spinning_stop", "1")
     plist: list = []
     for p in chosen:
         if p == "TensorrtExecutionProvider" and trt_shape:
