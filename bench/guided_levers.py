@@ -89,10 +89,13 @@ def main() -> int:
     p.add_argument("--variants", default="", help="comma-separated names (default: all)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0],
                    help="the simulator's seeds ([sim] seed: the task's motion), a clip each, one after the other")
+    p.add_argument("--head-model", default="", help="also the shipped variant with this head model (ONNX)")
     p.add_argument("--out", default="")
     args = p.parse_args()
+    if args.head_model:
+        VARIANTS[f"shipped, head {Path(args.head_model).name}"] = {"head_model": str(Path(args.head_model).resolve())}
     base = load_config(args.config)
-    names = [n for n in VARIANTS if not args.variants or n in args.variants.split(",")]
+    names = [n for n in VARIANTS if not args.variants or n in args.variants.split(",") or n.startswith("shipped, head")]
     runs = [run(base.model_copy(update={"sim": base.sim.model_copy(update={"seed": seed})}), names, args)
             for seed in args.seeds]
     result = {"config": args.config, "sets": args.sets, "seeds": args.seeds, "cpu": cpu_model(), "runs": runs}

@@ -13,6 +13,9 @@ if [[ -x .venv-train/bin/appliance ]]; then
 else
   $A bench detector --data $DATA --clip --out runs/bench-detector.json
 fi
+# the guided stage's levers side by side, with the published 3D (stock predict() from the train venv)
+PY=.venv/bin/python; [[ -x .venv-train/bin/python ]] && PY=.venv-train/bin/python
+$PY bench/guided_levers.py --seeds 0 1 2 --out runs/bench-guided-levers.json
 $A eval detector --data $DATA --limit 150 --out runs/eval-detector.json
 $A eval detector --data $DATA --limit 150 --no-refine --out runs/eval-detector-no-refine.json
 $A eval reconstruction --detector model --frames 30 --out runs/eval-reconstruction-model.json
