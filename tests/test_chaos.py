@@ -28,4 +28,6 @@ def test_a_short_soak_on_the_oracle(tmp_path, capsys):
     assert sum(report["faults"].values()) >= 1 and set(report["faults"]) <= {"view_gone", "bad_control"}
     assert report["stderr"]["tracebacks"] == 0
     assert report["rss_mb"]["max"] < 768                      # the unit's MemoryHigh
+    rss = report["rss_mb"]
+    assert rss["every_minute"][0] == rss["first"] and min(rss["every_minute"]) >= rss["min"]
     assert summary(report).startswith("chaos soak, ")

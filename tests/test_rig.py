@@ -128,3 +128,14 @@ def test_bad_rig_files(tmp_path):
 def test_duplicate_names(rig5):
     with pytest.raises(CalibrationError, match=r"rig: duplicate camera names"):
         Rig([rig5[0], rig5[0]])
+
+
+def test_two_views_meet_only_where_their_points_triangulate_to_one(rig5):
+    """two_views_meet: a point's projections in two views meet; the same pixels with one view's
+    moved 40 px along its image no longer do, nor does one view alone."""
+    X = np.array([[10.0, -5.0, 30.0]])
+    uv = rig5.project(X)                                  # (V, 1, 2)
+    other = np.array([[300.0, 50.0]])                     # a false detection elsewhere in view 0
+    assert rig5.two_views_meet([(0, np.vstack([other, uv[0]])), (3, uv[3])], 2.0)
+    assert not rig5.two_views_meet([(0, uv[0] + [0.0, 40.0]), (3, uv[3])], 2.0)
+    assert not rig5.two_views_meet([(0, uv[0])], 2.0)

@@ -52,16 +52,14 @@ set of grace for it. A search and a whole pass of every view run at once.
 from __future__ import annotations
 
 import dataclasses
-import itertools
 
 import numpy as np
 
 from appliance.config import Detector as DetectorConfig
 from appliance.detect.model import Detection, Detector
 from appliance.detect.stage import model_counters
-from appliance.detect.windows import head_centre, inside, to_frame
+from appliance.detect.windows import dedupe_tools, head_centre, inside, to_frame
 from appliance.geometry.rig import Rig
-from appliance.geometry.triangulate import dlt, project
 from appliance.skeleton import GRASPER, WRIST
 
 
@@ -239,7 +237,7 @@ class GuidedStage:
             radius = self.merge * min(self.detector.window_hw)
             for v, found in enumerate(self._followed(images, placed, starts)):
                 if found:    # where another tool's window found this one too, that detection wins
-                    out[v] = _dedupe_tools(out[v] + found, radius)
+                    out[v] = dedupe_tools(out[v] + found, radius)
         if self.pose_every != 1 and self._heads:
             recent = [int((c > self._k - self.full_every - self.defer_full).sum()) for c in self._confirmed]
             if min(recent) < self.min_views:
@@ -311,7 +309,7 @@ class GuidedStage:
         # one grasper found by two tools' windows (they overlap) is one grasper: keep the higher score
         radius = self.merge * min(ww, wh)
         for v in range(len(out)):
-            out[v] = _dedupe_tools(out[v], radius)
+            out[v] = dedupe_tools(out[v], radius)
         if self.pose_every == 1 and any(n < self.min_views for n in seen):
             self._force_full = True
         return out
@@ -378,29 +376,15 @@ class GuidedStage:
         found = [(v, np.array([d.keypoints[WRIST] for d in dets[v] if d.cls == GRASPER], float).reshape(-1, 2))
                  for v in views if dets[v]]
         found = [(v, uv) for v, uv in found if len(uv)]
-        return len(found) >= least and self._agree(found)
+        return len(found) >= least and self.rig.two_views_meet(found, self.came_in_px)
 
     def _came_in(self) -> bool:
         """A tool came in: graspers that no tracked tool explains, in the whole frames of two
         views within one staggered round, whose wrists triangulate to one point (a false
         detection seldom agrees with another view's). One view cannot triangulate a new tool,
         so then every view looks."""
-        return self._agree([(v, uv) for v, (k, uv) in self._unexplained.items() if self._k - k < self.full_every])
-
-    def _agree(self, found: list[tuple[int, np.ndarray]]) -> bool:
-        """Two views of ``found`` (view, (n, 2) wrists px) with wrists that triangulate within
-        ``came_in_px`` of both."""
-        V = len(self.rig)
-        for (a, uva), (b, uvb) in itertools.combinations(found, 2):
-            ia, ib = np.meshgrid(np.arange(len(uva)), np.arange(len(uvb)), indexing="ij")
-            uv = np.full((V, ia.size, 2), np.nan)
-            uv[a], uv[b] = uva[ia.ravel()], uvb[ib.ravel()]
-            und = self.rig.undistort(uv)
-            X = dlt(self.rig.P, und, iterations=0)
-            err = np.linalg.norm(project(self.rig.P, X)[[a, b]] - und[[a, b]], axis=-1).max(axis=0)
-            if (err <= self.came_in_px).any():
-                return True
-        return False
+        return self.rig.two_views_meet([(v, uv) for v, (k, uv) in self._unexplained.items()
+                                        if self._k - k < self.full_every], self.came_in_px)
 
     # -- where to look next ----------------------------------------------------------------------
     def observe(self, rec) -> None:
@@ -425,11 +409,11 @@ class GuidedStage:
             centre[off] = np.nan
             if any(self._same_tool(centre, h) for h in heads):
                 continue
-            old = [i for i, h in enumerate(self._heads) if self._same_tool(centre, h)]
             heads.append(centre)
             axes.append(self._axis_px(tool, off))
             # a tool tracked before keeps its confirmations; a new one, or any after a whole
             # pass, was just found by the pose model
+            old = [i for i, h in enumerate(self._heads) if self._same_tool(centre, h)]
             fresh = not old or self._since_full == 0
             confirmed.append(np.full(V, self._k) if fresh else self._confirmed[old[0]].copy())
         if len(heads) < len(self._heads) or (self._heads and not heads):
@@ -457,11 +441,3 @@ class GuidedStage:
         close = np.linalg.norm(a[both] - b[both], axis=1) <= self.merge * min(self.detector.window_hw)
         return close.mean() >= 0.5
 
-
-def _dedupe_tools(dets: list[Detection], radius_px: float) -> list[Detection]:
-    tools = sorted((d for d in dets if d.cls == GRASPER), key=lambda d: -d.score)
-    kept: list[Detection] = []
-    for d in tools:
-        if all(np.linalg.norm(head_centre(d) - head_centre(k)) > radius_px for k in kept):
-            kept.append(d)
-    return kept + [d for d in dets if d.cls != GRASPER]

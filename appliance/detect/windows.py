@@ -12,6 +12,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from appliance.skeleton import GRASPER
+
 if TYPE_CHECKING:
     from appliance.detect.model import Detection
 
@@ -76,3 +78,13 @@ def merge_refined(first: Detection, cands: list[Detection], x0: int, y0: int, ww
         a.setflags(write=False)
     return dataclasses.replace(first, box=b, keypoints=kp, kpt_conf=conf)
 
+
+def dedupe_tools(dets: list[Detection], radius_px: float) -> list[Detection]:
+    """One grasper found twice (two tools' windows overlap) is one: of graspers whose heads lie
+    within ``radius_px``, the higher-scoring one is kept; the rest of ``dets`` as it is."""
+    tools = sorted((d for d in dets if d.cls == GRASPER), key=lambda d: -d.score)
+    kept: list[Detection] = []
+    for d in tools:
+        if all(np.linalg.norm(head_centre(d) - head_centre(k)) > radius_px for k in kept):
+            kept.append(d)
+    return kept + [d for d in dets if d.cls != GRASPER]

@@ -203,6 +203,25 @@ class Rig:
 
         return dlt(self.P, self.undistort(uv), weights)
 
+    def two_views_meet(self, found: Sequence[tuple[int, np.ndarray]], max_px: float) -> bool:
+        """Whether two views of ``found`` (view, (n, 2) distorted px) see one point: a pair of
+        their points, one from each view, that triangulates to within ``max_px`` of both."""
+        import itertools
+
+        from appliance.geometry.triangulate import dlt, project
+
+        V = len(self)
+        for (a, uva), (b, uvb) in itertools.combinations(found, 2):
+            ia, ib = np.meshgrid(np.arange(len(uva)), np.arange(len(uvb)), indexing="ij")
+            uv = np.full((V, ia.size, 2), np.nan)
+            uv[a], uv[b] = uva[ia.ravel()], uvb[ib.ravel()]
+            und = self.undistort(uv)
+            X = dlt(self.P, und, iterations=0)
+            err = np.linalg.norm(project(self.P, X)[[a, b]] - und[[a, b]], axis=-1).max(axis=0)
+            if (err <= max_px).any():
+                return True
+        return False
+
     def reprojection_error(self, X: np.ndarray, uv: np.ndarray) -> np.ndarray:
         """(V, N) pixel distance between projections of X (N, 3) and uv (V, N, 2)."""
         uv = self.check_views(uv)

@@ -353,7 +353,11 @@ class Soak:
             "watchdog": {"pings": len(wd), "max_gap_s": round(max(gaps), 2) if gaps else None,
                          "gaps_over_unit_watchdog": sum(g > UNIT_WATCHDOG_S for g in gaps)},
             "rss_mb": {"first": round(rss[0], 1), "last": round(rss[-1], 1), "min": round(min(rss), 1),
-                       "max": round(max(rss), 1), "drift": round(rss[-1] - rss[0], 1)} if rss else None,
+                       "max": round(max(rss), 1), "drift": round(rss[-1] - rss[0], 1),
+                       # the second half's growth and a sample a minute: a plateau reached late and
+                       # a steady climb have the same two ends
+                       "growth_second_half": round(rss[-1] - rss[len(rss) // 2], 1),
+                       "every_minute": [round(r, 1) for r in rss[::12]]} if rss else None,
             "stderr": {"lines": len(lines), "tracebacks": tracebacks,
                        "warnings_errors": sum(problems.values()),
                        "most_frequent": problems.most_common(6)},
@@ -393,5 +397,6 @@ def summary(report: dict) -> str:
         f"  rate outside faults: {report['rate_outside_faults']['median']} frame sets/s; live poses: "
         f"{share * 100:.1f} %" if share is not None else "  no poses outside faults",
         f"  RSS: {rss.get('first')} -> {rss.get('last')} MB (drift {rss.get('drift')} MB, max "
-        f"{rss.get('max')}); watchdog: longest gap {report['watchdog']['max_gap_s']} s",
+        f"{rss.get('max')}, second half +{rss.get('growth_second_half')}); watchdog: longest gap "
+        f"{report['watchdog']['max_gap_s']} s",
     ])
