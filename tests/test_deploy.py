@@ -78,7 +78,7 @@ def _size(value: str) -> int:
 def test_unit_limits_memory_and_tasks_and_stays_exposed_little(tmp_path: Path):
     s = unit_settings(UNIT.read_text())
     high, top = _size(s["MemoryHigh"][0]), _size(s["MemoryMax"][0])
-    # the soaks' resident size is 313-400 MB (docs/results.md): at least twice that before reclaim
+    # the soaks' resident size is 313-415 MB (docs/results.md): at least twice that before reclaim
     assert 800 << 20 <= high < top <= 2 << 30
     assert 128 <= int(s["TasksMax"][0]) <= 1024
     assert s["Environment"].count("ORT_DISABLE_TELEMETRY=1") == 1
