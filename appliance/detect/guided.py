@@ -206,14 +206,14 @@ class GuidedStage:
             self.search_passes += 1
         self.views_skipped += read.count(False)
         if self.defer_full and full and self._heads:   # searching needs its whole frames now
-            self._deferred = ([im if v in full else None for v, im in enumerate(images)], full)
+            frames = [im if v in full else None for v, im in enumerate(images)]
             if self.defer_async:
                 if self._worker is None:
                     from concurrent.futures import ThreadPoolExecutor
                     self._worker = ThreadPoolExecutor(1, thread_name_prefix="deferred-whole")
-                self._pending = (self._worker.submit(self.detector.detect, self._deferred[0], heads=False),
-                                 *self._deferred)
-                self._deferred = None
+                self._pending = (self._worker.submit(self.detector.detect, frames, heads=False), frames, full)
+            else:
+                self._deferred = (frames, full)
             full = []
         out = self._windows(images, full, jobs)
         for v, r in enumerate(read):      # a view not read keeps its beans, not its graspers

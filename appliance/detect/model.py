@@ -188,7 +188,9 @@ class Detector:
         self.provider = self.session.get_providers()[0]
         # calls of at most narrow_calls images (a staggered view, a window or two) on a one-thread
         # CPU session: there a second pool thread that does not spin only adds a wake-up per op
-        self.narrow_calls = int(narrow_calls) if self.provider == "CPUExecutionProvider" and threads > 1 else 0
+        # (a fixed-batch export runs every call in chunks on the one session: no second one)
+        self.narrow_calls = (int(narrow_calls) if self.provider == "CPUExecutionProvider" and threads > 1
+                             and info.batch is None else 0)
         self._narrow = make_session(self.path, ["CPUExecutionProvider"], 1, False) if self.narrow_calls else None
         self.names = info.names
         self.nk = info.kpt_shape[0]

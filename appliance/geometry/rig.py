@@ -9,6 +9,7 @@ anipose's ``calibration.toml`` and caliscope's ``config.toml`` /
 """
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -206,8 +207,6 @@ class Rig:
     def two_views_meet(self, found: Sequence[tuple[int, np.ndarray]], max_px: float) -> bool:
         """Whether two views of ``found`` (view, (n, 2) distorted px) see one point: a pair of
         their points, one from each view, that triangulates to within ``max_px`` of both."""
-        import itertools
-
         from appliance.geometry.triangulate import dlt, project
 
         V = len(self)

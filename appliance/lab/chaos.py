@@ -48,6 +48,7 @@ DEFAULT_CONFIG = REPO / "config" / "box-5cam.toml"
 
 FAULTS = ("view_gone", "array_gone", "bad_control", "stalled_sub", "sigstop")
 WARMUP_S = 30.0
+RSS_EVERY_S = 5.0          # the daemon's resident size is sampled this often
 WATCHDOG_USEC = 10_000_000     # as the unit (WatchdogSec=10s): a ping every 5 s
 UNIT_WATCHDOG_S = 10.0          # WatchdogSec in deploy/easyvis-appliance.service
 
@@ -291,7 +292,7 @@ class Soak:
                 r = rss_mb(self.proc.pid)
                 if r is not None:
                     self.rss.append((now - t0, r))
-                next_rss = now + 5.0
+                next_rss = now + RSS_EVERY_S
             if now >= next_fault:
                 if not deck:
                     deck = list(self.args.faults)
@@ -357,7 +358,7 @@ class Soak:
                        # the second half's growth and a sample a minute: a plateau reached late and
                        # a steady climb have the same two ends
                        "growth_second_half": round(rss[-1] - rss[len(rss) // 2], 1),
-                       "every_minute": [round(r, 1) for r in rss[::12]]} if rss else None,
+                       "every_minute": [round(r, 1) for r in rss[::round(60 / RSS_EVERY_S)]]} if rss else None,
             "stderr": {"lines": len(lines), "tracebacks": tracebacks,
                        "warnings_errors": sum(problems.values()),
                        "most_frequent": problems.most_common(6)},
