@@ -6,6 +6,7 @@ the training venv). All rows take the clip in the same blocks of frame sets, in 
 see the same machine load.
 
     .venv-train/bin/python bench/guided_levers.py [--sets 300] [-c config/box-5cam.toml] [--variants a,b]
+        [--seeds 0 1 ...] [--bounce 90]
 
 Per row: the stage's mean, median and p99 ms a frame set (detect_frameset and observe, not the
 reconstruction), its CPU ms (process time, all threads), the crops the head model read twice,
@@ -34,21 +35,27 @@ from appliance.pipeline.build import build_detector, build_rig  # noqa: E402
 from appliance.reconstruct.reconstructor import Reconstructor  # noqa: E402
 from appliance.reconstruct.track import Tracker  # noqa: E402
 from appliance.sim.clip import render_clip  # noqa: E402
+from drivers.fake import clip_frame  # noqa: E402
 
 # name -> the [detector] fields it changes from the config's. "before": this bench's starting
 # point (one two-thread session for every call and the head model, a followed crop read twice
 # when its wrist moved more than 4 px, the deferred whole frames in observe()); "never": no crop
 # read twice (follow_settle_px); "worker": the deferred whole frames on a worker thread beside
 # the reconstruction (defer_async); "narrow": calls of 1-2 images
-# on a one-thread session and the head model on one thread.
+# on a one-thread session and the head model on one thread; "unled": the followed crops where
+# the tool was in the last frame set, not where it is heading (follow_lead 0), read again beyond 4 px.
 BEFORE = {"narrow_calls": 0, "head_threads": 0, "defer_async": False,
-          "follow_settle_px": 4.0}
+          "follow_settle_px": 4.0, "follow_lead": 0.0}
 VARIANTS = {
     "before": BEFORE,
     "never": {**BEFORE, "follow_settle_px": 1000.0},
     "never+narrow": {**BEFORE, "follow_settle_px": 1000.0, "narrow_calls": 2, "head_threads": 1},
     "worker": {**BEFORE, "defer_async": True},
     "worker+never": {**BEFORE, "defer_async": True, "follow_settle_px": 1000.0},
+    "unled": {"follow_lead": 0.0, "follow_settle_px": 4.0},
+    "lead 0.5 settle 4": {"follow_lead": 0.5, "follow_settle_px": 4.0},
+    "lead 1 settle 4": {"follow_lead": 1.0, "follow_settle_px": 4.0},
+    "lead 0.3": {"follow_lead": 0.3},
     "shipped": {},
 }
 
@@ -90,6 +97,9 @@ def main() -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[0],
                    help="the simulator's seeds ([sim] seed: the task's motion), a clip each, one after the other")
     p.add_argument("--head-model", default="", help="also the shipped variant with this head model (ONNX)")
+    p.add_argument("--bounce", type=int, default=0, metavar="N",
+                   help="play the clip's first N frames forward and back, as the daemon's fake array "
+                        "plays source.fake.clip_frames (0: the clip straight through)")
     p.add_argument("--out", default="")
     args = p.parse_args()
     if args.head_model:
@@ -136,7 +146,10 @@ def main() -> int:
 def run(cfg, names: list[str], args) -> dict:
     """One clip (the config's sim seed): every variant and the stock predictor in turn, block by
     block. Per variant its frame-set times (ms, past the first frame sets' search) and pose errors."""
-    clip = render_clip(cfg, frames=args.sets)
+    clip = render_clip(cfg, frames=args.bounce or args.sets)
+    # frame set i shows clip frame order[i] (bounced like the fake array's replay)
+    order = ([clip_frame(i, len(clip.jpegs), True) for i in range(args.sets)] if args.bounce
+             else list(range(min(args.sets, len(clip.jpegs)))))
     rig = build_rig(cfg)
     rows = {n: _Row(cfg, clip, rig, VARIANTS[n]) for n in names}
     first = [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in clip.jpegs[0]]
@@ -146,15 +159,16 @@ def run(cfg, names: list[str], args) -> dict:
     for _ in range(10):
         stock and stock(first)
     stock_ms, stock_cpu = [], []
-    sets = min(args.sets, len(clip.jpegs))
+    sets = len(order)
     load0 = os.getloadavg()[0]
     for start in range(0, sets, args.block):
         idx = range(start, min(start + args.block, sets))
-        frames = {i: [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in clip.jpegs[i]] for i in idx}
+        frames = {i: [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in clip.jpegs[order[i]]]
+                  for i in idx}
         for row in rows.values():
             time.sleep(0.2)
             for i in idx:
-                row.step(i, frames[i], clip.fps, clip.truths[i])
+                row.step(i, frames[i], clip.fps, clip.truths[order[i]])
         if stock:
             time.sleep(0.2)
             for i in idx:

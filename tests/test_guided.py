@@ -380,6 +380,28 @@ def test_a_followed_tool_that_has_gone_is_not_followed_on(sim5, rig5):
     assert sum(map(len, followed(gone.images, 0.0).values())) >= 3     # what the gate stops
 
 
+def test_a_followed_crop_is_placed_where_the_tool_is_heading(fixed_one, rig):
+    """follow_lead: a tool tracked in two frame sets in a row has its next crops placed its last
+    move ahead in every view (the wrist and the shaft point); a tool seen once, where it was;
+    lead 0, where it was. At 30 fps the head model then seldom needs a second look (the fake
+    clip, 5 views: 565 crops read twice against 2920 in 1800 frame sets)."""
+    tool = np.array([[5, 0, 10], [-5, 0, 10], [0, 10, 15], [0, 40, 30]], float)
+    step = np.array([3.0, -2.0, 1.0])
+    placed = {}
+    for lead in (0.0, 1.0, 0.5):
+        st = GuidedStage(Detector(fixed_one, window_hw=(256, 320)), rig, full_every=4, staggered=True,
+                         tuning=DetectorConfig(follow_lead=lead))
+        st.observe(_rec([tool]))
+        first = st._axes[0].copy()
+        np.testing.assert_allclose(first, st._seen[0])           # seen once: no move to lead by
+        st.observe(_rec([tool + step]))
+        now = rig.project(np.stack([tool[2] + step, tool[2] + step - st.shaft_mm * np.array([0, 0, 1.0])]))
+        np.testing.assert_allclose(st._seen[0], now, atol=1e-9)
+        placed[lead] = st._axes[0]
+        np.testing.assert_allclose(placed[lead], now + lead * (now - first), atol=1e-9)
+    assert np.abs(placed[1.0] - placed[0.0]).max() > 2.0          # the step moves it by pixels
+
+
 def test_pose_every_needs_a_head_model(fixed_one, rig):
     st = GuidedStage(Detector(fixed_one, window_hw=(256, 320)), rig, full_every=4, pose_every=0)
     assert st.pose_every == 1                      # nothing to follow with: windows as before

@@ -75,9 +75,13 @@ class Detector(Strict):
         "when deferred, beside the reconstruction, and count as without it"))
     shaft_point_mm: float = Field(30.0, gt=0, description=(
         "how far up the shaft the image's shaft axis point is placed from the wrist, mm"))
-    follow_settle_px: float = Field(4.0, ge=0, description=(
+    follow_settle_px: float = Field(6.0, ge=0, description=(
         "a followed wrist found within this of its crop's centre is not read again (the head model "
         "is trained on crops about 5 px off)"))
+    follow_lead: float = Field(0.5, ge=0, le=2, description=(
+        "a followed crop is placed this much of the tool's last move in each view ahead of where "
+        "it was (0: where it was): fewer crops read twice (follow_settle_px); a whole move ahead "
+        "overshoots the head model's wrist"))
     follow_min_peak: float = Field(0.15, ge=0, lt=1, description=(
         "a followed head whose heatmaps' mean peak is below this has gone (no detection), so a "
         "withdrawn tool leaves no phantom"))

@@ -34,8 +34,9 @@ the frame set's passes will read; ``detect_frameset(fs)`` runs them.
 ``pose_every`` (with a head model): between full passes the pose model's window runs in view
 v only in frame sets k with (k + v) % pose_every == 0 (0: never). In the other views the head
 model alone follows each tracked tool: its crop is placed where the tool's wrist and shaft
-project from the last frame set, once more where the head model then puts the wrist (if that
-is more than ``settle_px`` away), and its wrist and jaw tips are that view's detection (the
+project from the last frame set, moved on by the last frame set's move (``follow_lead``), once
+more where the head model then puts the wrist (if that is more than ``settle_px`` away), and
+its wrist and jaw tips are that view's detection (the
 shaft point, the tracker's own, is not). A 96x96 crop costs a fraction of a 160x224 window.
 The head model says only weakly that a tool has gone (its heatmaps spread out: a crop whose
 mean peak is below ``follow_min_peak`` gives no detection), so it also follows a tool only in
@@ -90,6 +91,7 @@ class GuidedStage:
         self.followed = 0              # head-model-only detections made
         self.read_again = 0            # of their crops, those read a second time (settle_px)
         self.settle_px = t.follow_settle_px
+        self.lead = t.follow_lead
         self.follow_min_peak = t.follow_min_peak
         self.max_windows = int(max_windows)   # 0: one per tracked tool in every view it is in
         self.views_skipped = 0
@@ -112,6 +114,7 @@ class GuidedStage:
         self._beans: list[list[Detection]] = [[] for _ in range(len(rig))]
         self._heads: list[np.ndarray] = []        # per tool (V, 2) window centres, NaN = not in view
         self._axes: list[np.ndarray] = []         # per tool (V, 2, 2) wrist and shaft px, NaN = unknown
+        self._seen: list[np.ndarray] = []         # the same where the last frame set put them (no lead)
         self._confirmed: list[np.ndarray] = []    # per tool (V,) the last k a pose pass found it there
         self._sizes = np.array([c.size for c in rig.cameras], float)   # (V, 2) width, height
 
@@ -395,7 +398,7 @@ class GuidedStage:
             images, full = self._deferred
             self._deferred = None
             self._whole_frames(images, full)   # compared with the heads this frame set was planned on
-        heads, axes, confirmed = [], [], []
+        heads, axes, seen, confirmed = [], [], [], []
         V = len(self.rig)
         for tool in rec.tools:
             X = tool.keypoints_mm[np.isfinite(tool.keypoints_mm).all(axis=1)]
@@ -410,17 +413,20 @@ class GuidedStage:
             if any(self._same_tool(centre, h) for h in heads):
                 continue
             heads.append(centre)
-            axes.append(self._axis_px(tool, off))
+            seen.append(self._axis_px(tool, off))
             # a tool tracked before keeps its confirmations; a new one, or any after a whole
             # pass, was just found by the pose model
             old = [i for i, h in enumerate(self._heads) if self._same_tool(centre, h)]
+            # its crops go where it is heading: the last move again (NaN where either is unknown)
+            move = seen[-1] - self._seen[old[0]] if old else np.nan
+            axes.append(np.where(np.isfinite(move), seen[-1] + self.lead * move, seen[-1]))
             fresh = not old or self._since_full == 0
             confirmed.append(np.full(V, self._k) if fresh else self._confirmed[old[0]].copy())
         if len(heads) < len(self._heads) or (self._heads and not heads):
             self._force_full = True                         # a tool was lost: look everywhere
         if heads:
             self._coming = 0
-        self._heads, self._axes, self._confirmed = heads, axes, confirmed
+        self._heads, self._axes, self._seen, self._confirmed = heads, axes, seen, confirmed
 
     def _axis_px(self, tool, off: np.ndarray) -> np.ndarray:
         """(V, 2, 2) the tool's wrist and a point up its shaft in each view, NaN where unknown."""

@@ -229,9 +229,15 @@ class Detector:
         if image.ndim != 3 or image.shape[2] != 3 or image.shape[0] < 1 or image.shape[1] < 1:
             return f"shape {image.shape}, expected (H, W, 3) BGR"
         # A uniform frame (lens cap, lights off, a stalled capture) has nothing to find, but a model
-        # can still fire on it: skip it. Every 4th pixel is enough and costs ~20 us.
-        sub = image[::4, ::4]
-        if int(sub.max()) - int(sub.min()) <= self.blank_range:
+        # can still fire on it: skip it. Every 4th row is enough: one OpenCV pass over a 2D view
+        # of them, 5 us at 640x480 (numpy's min and max over every 4th pixel of 3D: 230 us, and
+        # the guided stage checks a frame more than once a frame set).
+        if image.flags.c_contiguous:
+            lo, hi = cv2.minMaxLoc(image.reshape(image.shape[0], -1)[::4])[:2]
+        else:
+            sub = image[::4, ::4]
+            lo, hi = sub.min(), sub.max()
+        if int(hi) - int(lo) <= self.blank_range:
             return f"blank frame (uniform, max - min <= {self.blank_range})"
         return None
 
