@@ -17,7 +17,8 @@ import time
 import numpy as np
 
 from appliance.config import load_config
-from appliance.reconstruct.reconstructor import Reconstructor, oriented, through_port
+from appliance.reconstruct.ports import through_port
+from appliance.reconstruct.reconstructor import Reconstructor, oriented
 from appliance.skeleton import BEAN, GRASPER
 from appliance.geometry.triangulate import shaft_direction, triangulate_robust
 
