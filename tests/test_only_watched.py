@@ -53,6 +53,10 @@ def _run(cfg, seconds: float, subscribe_after: dict[float, str]):
                 subs.append((time.monotonic(), name, display.declare_subscriber(f"{base}/view/{name}", on_view)))
             time.sleep(max(0.0, t0 + seconds - time.monotonic()))
             status = p.status()
+            since = {name: t for t, name, _ in subs}
+            while subs:           # no more seen from here on, then count what was published
+                subs.pop()[2].undeclare()
+            time.sleep(0.1)       # the count comes just after each put returns
             published = pub.counts["views"]
         finally:
             for *_, s in subs:
@@ -60,7 +64,7 @@ def _run(cfg, seconds: float, subscribe_after: dict[float, str]):
             display.close()
             p.stop.set()
             runner.join()
-    return seen, {name: t for t, name, _ in subs}, status, published, p
+    return seen, since, status, published, p
 
 
 @pytest.mark.slow

@@ -34,10 +34,10 @@ the frame set's passes will read; ``detect_frameset(fs)`` runs them.
 ``pose_every`` (with a head model): between full passes the pose model's window runs in view
 v only in frame sets k with (k + v) % pose_every == 0 (0: never). In the other views the head
 model alone follows each tracked tool: its crop is placed where the tool's wrist and shaft
-project from the last frame set, moved on by the last frame set's move (``follow_lead``), once
+project from the last frame set, moved on by part of its last move (``follow_lead``), once
 more where the head model then puts the wrist (if that is more than ``settle_px`` away), and
-its wrist and jaw tips are that view's detection (the
-shaft point, the tracker's own, is not). A 96x96 crop costs a fraction of a 160x224 window.
+its wrist and jaw tips are that view's detection (the shaft point, the tracker's own, is not).
+A 96x96 crop costs a fraction of a 160x224 window.
 The head model says only weakly that a tool has gone (its heatmaps spread out: a crop whose
 mean peak is below ``follow_min_peak`` gives no detection), so it also follows a tool only in
 views where the pose model found it within ``full_every`` frame sets, never a held one; a tool
@@ -417,7 +417,7 @@ class GuidedStage:
             # a tool tracked before keeps its confirmations; a new one, or any after a whole
             # pass, was just found by the pose model
             old = [i for i, h in enumerate(self._heads) if self._same_tool(centre, h)]
-            # its crops go where it is heading: the last move again (NaN where either is unknown)
+            # its crops go where it is heading: follow_lead of its last move on (none where unknown)
             move = seen[-1] - self._seen[old[0]] if old else np.nan
             axes.append(np.where(np.isfinite(move), seen[-1] + self.lead * move, seen[-1]))
             fresh = not old or self._since_full == 0
