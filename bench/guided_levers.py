@@ -43,7 +43,8 @@ from drivers.fake import clip_frame  # noqa: E402
 # read twice (follow_settle_px); "worker": the deferred whole frames on a worker thread beside
 # the reconstruction (defer_async); "narrow": calls of 1-2 images
 # on a one-thread session and the head model on one thread; "unled": the followed crops where
-# the tool was in the last frame set, not where it is heading (follow_lead 0), read again beyond 4 px.
+# the tool was in the last frame set, not where it is heading (follow_lead 0), read again beyond 4 px;
+# "export graph": the pose model's graph as exported, not rewritten for the CPU (cpu_graph).
 BEFORE = {"narrow_calls": 0, "head_threads": 0, "defer_async": False,
           "follow_settle_px": 4.0, "follow_lead": 0.0}
 VARIANTS = {
@@ -56,6 +57,7 @@ VARIANTS = {
     "lead 0.5 settle 4": {"follow_lead": 0.5, "follow_settle_px": 4.0},
     "lead 1 settle 4": {"follow_lead": 1.0, "follow_settle_px": 4.0},
     "lead 0.3": {"follow_lead": 0.3},
+    "export graph": {"cpu_graph": False},
     "shipped": {},
 }
 

@@ -26,7 +26,7 @@ def test_unknown_key_names_file_path_and_allowed(tmp_path):
     with pytest.raises(ConfigError) as e:
         load_config(p)
     assert str(e.value) == (f"{p}: detector.modle: unknown key; allowed here: came_in_px, "
-                            "conf_threshold, defer_async, defer_full, follow_lead, follow_min_peak, follow_settle_px, full_every, head_model, "
+                            "conf_threshold, cpu_graph, defer_async, defer_full, follow_lead, follow_min_peak, follow_settle_px, full_every, head_model, "
                             "head_threads, input, iou_threshold, kpt_conf_threshold, max_batch, max_windows, model, "
                             "narrow_calls, oks_sigmas, pose_every, providers, refine, shaft_point_mm, staggered, "
                             "threads, type, window, window_gate, window_merge")

@@ -1,7 +1,7 @@
 """The pose detector: decode, letterbox mapping, batching and bad input.
 
-Two kinds of model: tiny ONNX graphs written here byte by byte (the runtime
-venv has no ``onnx`` package) whose output is a fixed, known prediction, so the
+Two kinds of model: tiny ONNX graphs written here byte by byte (no ``onnx``
+package needed, and nothing it could rewrite: detect/graph.py) whose output is a fixed, known prediction, so the
 decode is checked exactly; and the shipped model ``models/easyvis-pose.onnx``
 (skipped when absent; ``EASYVIS_TEST_MODEL=path`` points the tests at another
 export, e.g. a checkpoint during training).
@@ -130,6 +130,21 @@ def test_nms_drops_overlaps_above_threshold_only():
     assert keep.tolist() == [0, 2, 3]          # IoU(0, 3) = 1/3 stays
     assert nms(boxes, np.array([0.9, 0.8, 0.7, 0.6]), 0.6, 1).tolist() == [0]
     assert nms(np.zeros((0, 4)), np.zeros(0), 0.5, 10).size == 0
+
+
+def test_nms_of_a_few_boxes_at_once_equals_one_box_at_a_time():
+    """boxes.nms takes every pair's IoU at once up to MATRIX_NMS candidates, one box at a time beyond:
+    the same boxes, in the same order, either way (ties in score included)."""
+    from appliance.detect.boxes import _nms_loop
+
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 7, 40, 300):
+        for _ in range(20):
+            c, wh = rng.random((n, 2)) * 200, rng.random((n, 2)) * 40 + 5
+            boxes, scores = np.concatenate([c - wh / 2, c + wh / 2], 1), rng.random(n).round(2)
+            for max_det in (1, 5, 100):
+                want = _nms_loop(boxes, np.argsort(-scores, kind="stable"), 0.5, max_det)
+                assert nms(boxes, scores, 0.5, max_det).tolist() == want.tolist()
 
 
 def test_decode_known_prediction_in_image_pixels(fixed):

@@ -312,6 +312,9 @@ def test_shipped_model_on_the_exact_rig_is_not_called_a_drifted_rig(tmp_path, ca
     bpe = checks["calibration.bpe"]
     assert bpe["status"] == "pass", bpe["detail"]
     assert bpe["data"]["probe"] == "bean centres, median" and bpe["data"]["bpe_px"] < 3.0
+    # which graph runs: the export rewritten for the CPU (detect/graph.py), checked at load
+    graph = "rewritten for the CPU (split convolutions, raw head), checked"
+    assert checks["model"]["detail"].endswith(f"; graph: {graph}") and checks["model"]["data"]["graph"] == graph
 
 
 def test_ports_that_no_tool_goes_through_warn(tmp_path, capsys):

@@ -8,6 +8,11 @@ from appliance.lab import eval_scoring as ev
 
 TOLERANCE_S = 0.2
 PATH_TOLERANCE = 0.03
+# With the shipped models the seed-0 session's path error moves by a point or more when nothing
+# but a last digit changes (follow_lead 0.499 / 0.5 / 0.501: 2.9 / 2.1 / 2.7 %; the pose graph
+# rewritten for the CPU, detections equal to 1e-4 px: 3.4 %; docs/results.md, 2026-12-17), as
+# one tracking decision flips and the frame sets the tool is had in change.
+MODEL_PATH_TOLERANCE = 0.05
 
 
 def _cfg(name: str, graspers: int = 1, oracle: bool = True):
@@ -72,4 +77,4 @@ def test_the_shipped_model_session(tmp_path):
     placed = [e for e in r.summary.events if e.kind == "placed"]
     assert len(placed) >= 5 and r.phantoms == []
     assert r.max_dt() <= TOLERANCE_S
-    assert abs(r.path_error()["port0"]) <= PATH_TOLERANCE
+    assert abs(r.path_error()["port0"]) <= MODEL_PATH_TOLERANCE, ev.report([r])

@@ -31,6 +31,10 @@ class Detector(Strict):
         "triangulated from it)"))
     threads: int = Field(2, ge=1, le=64, description=(
         "ONNX Runtime intra-op threads; 2 for the 2-core box PCs the appliance was tuned on"))
+    cpu_graph: bool = Field(True, description=(
+        "on the CPU, run the export's graph rewritten for ONNX Runtime's kernels (no Split, the "
+        "head's decode in numpy for the few candidates), checked against the export at load: the "
+        "same detections for less time a call; false: the export as it is"))
     narrow_calls: int = Field(2, ge=0, le=64, description=(
         "inference calls of at most this many images (a staggered view, a window or two) run on a "
         "second, one-thread session: two threads that do not spin are slower there (a wake-up per "

@@ -46,6 +46,31 @@ class Letterbox:
 def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float, max_det: int) -> np.ndarray:
     """Greedy NMS (torchvision semantics: drop IoU > threshold). boxes (N, 4) xyxy -> kept indices."""
     order = np.argsort(-scores, kind="stable")
+    if order.size > MATRIX_NMS:
+        return _nms_loop(boxes, order, iou_threshold, max_det)
+    # A few dozen candidates a view: every pair's IoU at once, then the greedy pass over booleans
+    # (a numpy call per kept box cost 10-40 us each; a view's decode is 100 us)
+    x0, y0, x1, y1 = boxes[order].T
+    area = (x1 - x0) * (y1 - y0)
+    iw = np.minimum(x1[:, None], x1) - np.maximum(x0[:, None], x0)
+    ih = np.minimum(y1[:, None], y1) - np.maximum(y0[:, None], y0)
+    inter = np.clip(iw, 0, None) * np.clip(ih, 0, None)
+    over = inter / (area[:, None] + area - inter + 1e-9) > iou_threshold
+    keep: list[int] = []
+    alive = np.ones(order.size, bool)
+    for i in range(order.size):
+        if alive[i]:
+            keep.append(i)
+            if len(keep) >= max_det:
+                break
+            alive &= ~over[i]
+    return order[np.asarray(keep, dtype=np.int64)]
+
+
+MATRIX_NMS = 1024   # more candidates (an mAP sweep at a low threshold): one box at a time, no N x N matrix
+
+
+def _nms_loop(boxes: np.ndarray, order: np.ndarray, iou_threshold: float, max_det: int) -> np.ndarray:
     x0, y0, x1, y1 = boxes.T
     area = (x1 - x0) * (y1 - y0)
     keep = []

@@ -42,6 +42,7 @@ import numpy as np
 
 from appliance.errors import ModelError
 from appliance.detect.boxes import Letterbox, nms, rect_input
+from appliance.detect.graph import cpu_session
 from appliance.detect.head import HeadModel
 from appliance.detect.onnx_model import make_session, read_model_info
 from appliance.detect.runtime import onnxruntime
@@ -87,7 +88,8 @@ class Detector:
                  refine: bool = False, refine_min_score: float | None = None,
                  refine_max_per_view: int = 4, window_hw: tuple[int, int] | None = None,
                  max_batch: int = 0, head_model: str | Path | None = None,
-                 head_kpt_conf: float = 0.3, narrow_calls: int = 0, head_threads: int = 0) -> None:
+                 head_kpt_conf: float = 0.3, narrow_calls: int = 0, head_threads: int = 0,
+                 cpu_graph: bool = True) -> None:
         self.path = Path(model)
         # the grasper head model (head.py): wrist and jaw tips again from a turned native crop
         self.head = HeadModel(head_model, list(providers), int(head_threads or threads)) if head_model else None
@@ -133,12 +135,25 @@ class Detector:
             self.session = make_session(self.path, providers, int(threads), spin,
                                          trt_shape=(info.input_name, max_views, self.input_hw))
         self.provider = self.session.get_providers()[0]
+        # On the CPU, the export rewritten for ONNX Runtime's kernels and checked against it (graph.py);
+        # raw_head: its layout, where it runs. graph: which graph runs, and why, for doctor.
+        self.raw_head, graph, self.graph = None, None, "the export's"
+        if cpu_graph and self.provider == "CPUExecutionProvider":
+            lean, why = cpu_session(self.session, self.path, info.nc, info.kpt_shape[0], self.input_hw,
+                                    int(threads), spin, info.batch)
+            if lean:
+                self.session, graph, self.raw_head = lean
+                self.graph = "rewritten for the CPU (split convolutions, raw head), checked"
+            else:
+                self.graph = f"the export's ({why})"
+                log.info("%s: the export's graph runs as it is: %s", self.path, why)
         # calls of at most narrow_calls images (a staggered view, a window or two) on a one-thread
         # CPU session: there a second pool thread that does not spin only adds a wake-up per op
         # (a fixed-batch export runs every call in chunks on the one session: no second one)
         self.narrow_calls = (int(narrow_calls) if self.provider == "CPUExecutionProvider" and threads > 1
                              and info.batch is None else 0)
-        self._narrow = make_session(self.path, ["CPUExecutionProvider"], 1, False) if self.narrow_calls else None
+        self._narrow = (make_session(self.path, ["CPUExecutionProvider"], 1, False, graph=graph)
+                        if self.narrow_calls else None)
         self.names = info.names
         self.nk = info.kpt_shape[0]
         self.rejected: Counter[str] = Counter()
@@ -159,7 +174,7 @@ class Detector:
                    window_hw=tuple(cfg.window) if cfg.window else None, max_batch=cfg.max_batch,
                    head_model=resolve(cfg.head_model) if cfg.head_model else None,
                    head_kpt_conf=cfg.kpt_conf_threshold, narrow_calls=cfg.narrow_calls,
-                   head_threads=cfg.head_threads,
+                   head_threads=cfg.head_threads, cpu_graph=cfg.cpu_graph,
                    **({"input_hw": tuple(cfg.input)} if cfg.input else {}), **kwargs)
 
     def __repr__(self) -> str:
@@ -314,11 +329,12 @@ class Detector:
             raise ModelError(f"{self.path}: inference on {self.provider} failed: {exc}") from exc
         ident = Letterbox((wh, ww), wh, ww, 0, 0)
         for slot, (i, _, x0, y0) in enumerate(slots):
-            result[i] = (x0, y0, self._decode(raw[slot], ident))
+            result[i] = (x0, y0, self._decode(raw[slot], ident, self.window_hw))
         return result
 
     def _infer(self, n: int, source: np.ndarray | None = None, key: str = "frames") -> np.ndarray:
-        """Raw output (n, 4 + nc + 3K, A) for the first n slots of the batch (or of ``source``)."""
+        """Raw output (n, C, A) for the first n slots of the batch (or of ``source``): C = 4 + nc + 3K
+        from the export, 4R + nc + 3K from the rewritten graph (``raw_head``)."""
         import onnxruntime as ort
 
         batch = (self._batch if source is None else source)[:n]
@@ -357,19 +373,25 @@ class Detector:
         return buf
 
     def decode(self, pred: np.ndarray, frame_hw: tuple[int, int]) -> list[Detection]:
-        """Detections from one view's raw output ``(4 + nc + 3K, A)`` for a frame of ``frame_hw``."""
+        """Detections from one view's raw output for a frame of ``frame_hw``: ``(4 + nc + 3K, A)`` from
+        the export, ``(4R + nc + 3K, A)`` where the graph was rewritten (``raw_head``)."""
         return self._decode(pred, Letterbox.fit(tuple(frame_hw), self.input_hw))
 
-    def _decode(self, pred: np.ndarray, lb: Letterbox) -> list[Detection]:
+    def _decode(self, pred: np.ndarray, lb: Letterbox, input_hw: tuple[int, int] | None = None) -> list[Detection]:
+        """One image's raw output -> detections in frame px; ``input_hw``: the call's input (windows')."""
         nc, nk = self.info.nc, self.nk
-        scores = pred[4:4 + nc]                                   # (nc, A)
-        cls = scores.argmax(0)
-        conf = np.take_along_axis(scores, cls[None], 0)[0]
-        idx = np.flatnonzero(conf > self.conf_threshold)
+        first = 4 * self.raw_head.reg_max if self.raw_head else 4
+        scores = pred[first:first + nc]                           # (nc, A)
+        idx = np.flatnonzero(scores.max(0) > self.conf_threshold)
         if idx.size == 0:
             return []
-        cand = pred[:, idx].T.astype(np.float64)                  # (N, C)
-        cls, conf = cls[idx], conf[idx]
+        picked = scores[:, idx]                                   # class and score of the candidates only
+        cls = picked.argmax(0)
+        conf = picked[cls, np.arange(idx.size)]
+        if self.raw_head:                                         # the export's columns, for these anchors
+            cand = self.raw_head.decode(pred, idx, input_hw or self.input_hw)
+        else:
+            cand = pred[:, idx].T.astype(np.float64)              # (N, C)
         if idx.size > 30000:                                      # Ultralytics' max_nms
             top = np.argsort(-conf, kind="stable")[:30000]
             cand, cls, conf = cand[top], cls[top], conf[top]
@@ -380,13 +402,11 @@ class Detector:
         keep = nms(xyxy + offset, conf, self.iou_threshold, self.max_det)
         gx, gy = lb.gain_xy
         fh, fw = lb.frame_hw
-        box = xyxy[keep]
-        box[:, [0, 2]] = ((box[:, [0, 2]] - lb.left) / gx).clip(0, fw)
-        box[:, [1, 3]] = ((box[:, [1, 3]] - lb.top) / gy).clip(0, fh)
+        box = (xyxy[keep] - (lb.left, lb.top, lb.left, lb.top)) / (gx, gy, gx, gy)
+        np.clip(box, 0, (fw, fh, fw, fh), out=box)
         kp = cand[keep, 4 + nc:].reshape(-1, nk, 3)
-        kxy = np.empty((len(keep), nk, 2))
-        kxy[..., 0] = ((kp[..., 0] - lb.left) / gx).clip(0, fw)
-        kxy[..., 1] = ((kp[..., 1] - lb.top) / gy).clip(0, fh)
+        kxy = (kp[..., :2] - (lb.left, lb.top)) / (gx, gy)
+        np.clip(kxy, 0, (fw, fh), out=kxy)
         dets = []
         for j, i in enumerate(keep):
             b, k, c = box[j], kxy[j], kp[j, :, 2].copy()
@@ -394,7 +414,3 @@ class Detector:
                 a.setflags(write=False)
             dets.append(Detection(int(cls[i]), float(conf[i]), b, k, c))
         return dets
-
-    def warmup(self, views: int = 5, frame_hw: tuple[int, int] = (480, 640)) -> None:
-        """Run a grey frame set once, so the first real frame set is not the slow one."""
-        self.detect([np.full((*frame_hw, 3), PAD_VALUE, np.uint8)] * views)

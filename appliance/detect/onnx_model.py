@@ -87,8 +87,9 @@ def read_model_info(session, path: Path) -> ModelInfo:
 
 
 def make_session(path: Path, providers: Sequence[str], threads: int, spin: bool,
-                  trt_shape: tuple[str, int, tuple[int, int]] | None = None):
-    """An ONNX Runtime session on the providers of ``providers`` that are present, in that order."""
+                  trt_shape: tuple[str, int, tuple[int, int]] | None = None, graph: bytes | None = None):
+    """An ONNX Runtime session on the providers of ``providers`` that are present, in that order.
+    ``graph``: the model's bytes to run instead of the file (graph.py's rewrite of it)."""
     ort = onnxruntime()                 # telemetry off, its logger quiet (detect/runtime.py)
 
     if not path.is_file():
@@ -136,7 +137,7 @@ def make_session(path: Path, providers: Sequence[str], threads: int, spin: bool,
         else:
             plist.append(p)
     try:
-        return ort.InferenceSession(str(path), sess_options=opts, providers=plist)
+        return ort.InferenceSession(str(path) if graph is None else graph, sess_options=opts, providers=plist)
     except Exception as exc:  # onnxruntime raises its own Fail/InvalidProtobuf/InvalidGraph types
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ModelError(f"{path}: not a readable ONNX model ({first[:300]})") from None

@@ -79,14 +79,16 @@ def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int
         tools = sorted((d for d in dets if d.cls == GRASPER), key=lambda d: -d.score)
         b = tools[0].box if tools else (0, 0, ims[v].shape[1], ims[v].shape[0])
         centres.append((v, (b[0] + b[2]) / 2, (b[1] + b[3]) / 2))
-    runs = {"ours": det.detect, "ours_refine": refined.detect,
+    # the export's graph as it is, beside ours rewritten for the CPU (detect/graph.py)
+    export = Detector(model, threads=threads, conf_threshold=conf, iou_threshold=iou, cpu_graph=False, **size)
+    runs = {"ours": det.detect, "ours_export": export.detect, "ours_refine": refined.detect,
             "windows": lambda frames: refined.detect_windows(frames, centres)}
     if head_model:   # the full pass and then the head model on every grasper it found
         runs["ours_head"] = Detector(model, threads=threads, conf_threshold=conf, iou_threshold=iou,
                                      head_model=head_model, **size).detect
     result: dict = {"model": str(model), "views": views, "frame": list(ims[0].shape[:2]),
                     "input": list(det.input_hw), "window": list(refined.window_hw), "full_every": full_every,
-                    "threads": threads, "provider": det.provider,
+                    "threads": threads, "provider": det.provider, "graph": det.graph,
                     "cpu_count": os.cpu_count(), "load_avg_1m_before": os.getloadavg()[0]}
     if stock:
         fn, why = _stock(model, ims, det.input_hw, conf, iou)
@@ -159,6 +161,7 @@ def bench(model: Path, data: Path, sets: int = 300, views: int = 5, threads: int
     if "stock" in times:
         result["speedup_median"] = result["stock"]["median_ms"] / result["ours"]["median_ms"]
         result["speedup_guided"] = result["stock"]["median_ms"] / result["guided_mean_ms"]
+    result["export_over_ours"] = result["ours_export"]["median_ms"] / result["ours"]["median_ms"]
     result["load_avg_1m_after"] = os.getloadavg()[0]
     return result
 
@@ -261,13 +264,14 @@ def report(r: dict) -> str:
     lines = [f"detector bench: {r['views']} views of {r['frame'][1]}x{r['frame'][0]} -> input "
              f"{r['input'][0]}x{r['input'][1]}, {r['provider']}, {r['threads']} threads, "
              f"{r['cpu_count']} CPUs ({cpu_model()}), load {r['load_avg_1m_before']:.1f}", f"{'':<14}{'median':>9}{'p99':>9}{'CPU':>9}  ms per frame set (CPU: process time, all threads)"]
-    for name in ("ours", "ours_head", "ours_refine", "windows", "stock", "ours_square", "ours_per_view", "ours_spinning",
+    for name in ("ours", "ours_export", "ours_head", "ours_refine", "windows", "stock", "ours_square", "ours_per_view", "ours_spinning",
                  "two_sessions"):
         v = r.get(name)
         if isinstance(v, dict):
             lines.append(f"{name:<14}{v['median_ms']:9.1f}{v['p99_ms']:9.1f}{v['cpu_median_ms']:9.1f}")
         elif isinstance(v, str):
             lines.append(f"{name:<14}{v}")
+    lines.append(f"graph: ours {r['graph']}; ours_export the export's as it is")
     s = r["ours_stages_median_ms"]
     lines.append(f"ours by stage (median): letterbox {s['letterbox']:.1f}, inference {s['inference']:.1f}, "
                  f"decode {s['decode']:.1f} ms")
@@ -279,4 +283,6 @@ def report(r: dict) -> str:
     if "speedup_median" in r:
         lines.append(f"ours is {r['speedup_median']:.2f}x faster than the stock predictor (median); "
                      f"guided {r['speedup_guided']:.2f}x")
+    if "export_over_ours" in r:
+        lines.append(f"ours is {r['export_over_ours']:.2f}x faster than ours on the export's graph (median)")
     return "\n".join(lines)

@@ -39,8 +39,9 @@ def _model(cfg: ApplianceConfig, clip, cap: Capture | None, rig=None):
         info = det.info
         detail = (f"{det.path.name}: {info.nc} classes ({', '.join(info.names[i] for i in sorted(info.names))}), "
                   f"{det.nk} keypoints, input {det.input_hw[0]}x{det.input_hw[1]}, {det.provider}"
-                  + (f"; head model {det.head.path.name}" if det.head else ""))
+                  + (f"; head model {det.head.path.name}" if det.head else "") + f"; graph: {det.graph}")
         data = {"path": str(det.path), "provider": det.provider, "input_hw": list(det.input_hw),
+                "graph": det.graph,
                 "head_model": str(det.head.path) if det.head else None}
         if det.provider != want:
             model = Check("model", WARN, detail + f" (configured {want})",

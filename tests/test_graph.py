@@ -1,0 +1,95 @@
+"""The pose export rewritten for the CPU (detect/graph.py): the same detections as the export, and a
+graph it does not know, or a rewrite that came out wrong, left as exported."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from appliance.detect import graph
+from appliance.detect.model import Detector
+from test_detect import ANCHORS, POSE_META, _dataset_frames, fixed_output_model, real_model  # noqa: F401
+
+
+@pytest.fixture(scope="module")
+def pair(real_model):
+    model = real_model
+    return (Detector(model, threads=2, cpu_graph=False), Detector(model, threads=2, narrow_calls=2),
+            Detector(model, threads=2, window_hw=(256, 320)))
+
+
+def _same(a, b, atol=1e-3):
+    assert [d.cls for d in a] == [d.cls for d in b]
+    for x, y in zip(a, b):
+        assert abs(x.score - y.score) < 1e-5
+        np.testing.assert_allclose(x.box, y.box, atol=atol)
+        np.testing.assert_allclose(x.keypoints, y.keypoints, atol=atol)
+        np.testing.assert_allclose(x.kpt_conf, y.kpt_conf, atol=1e-5)
+
+
+def test_the_rewritten_graph_finds_what_the_export_finds(pair):
+    export, cpu, _ = pair
+    assert export.raw_head is None and export.graph == "the export's"
+    assert cpu.raw_head == graph.RawHead(16, 2, 4)
+    assert cpu.graph == "rewritten for the CPU (split convolutions, raw head), checked"
+    _, frames = _dataset_frames("S4", 5)
+    a, b = export.detect(frames), cpu.detect(frames)
+    assert sum(len(v) for v in a) >= 5          # the frames show graspers and beans
+    for x, y in zip(a, b):
+        _same(x, y)
+    # the windows (native pixels, another input size on the same graph) and the narrow session
+    centres = [(v, 320.0, 240.0) for v in range(5)]
+    for (x0, y0, x), (u0, v0, y) in zip(export.detect_windows(frames, centres),
+                                        cpu.detect_windows(frames, centres)):
+        assert (x0, y0) == (u0, v0)
+        _same(x, y)
+    assert cpu._narrow is not None
+    for x, y in zip(export.detect(frames[:1]), cpu.detect(frames[:1])):
+        _same(x, y)
+
+
+def test_windows_of_another_size_decode_on_their_own_anchor_grid(pair):
+    export, _, wide = pair
+    _, frames = _dataset_frames("S4", 3)
+    ref = Detector(export.path, threads=2, window_hw=(256, 320), cpu_graph=False)
+    centres = [(v, 300.0, 250.0) for v in range(3)]
+    for (_, _, x), (_, _, y) in zip(ref.detect_windows(frames, centres), wide.detect_windows(frames, centres)):
+        _same(x, y)
+    assert graph.anchors(256, 320)[0].shape == (32 * 40 + 16 * 20 + 8 * 10, 2)
+
+
+def test_the_rewrite_leaves_no_split_and_no_softmax(real_model):
+    import onnx
+
+    data, head = graph.rewrite(real_model, 2, 4)
+    model = onnx.load_from_string(data)
+    ops = [n.op_type for n in model.graph.node]
+    assert "Split" not in ops and "Softmax" not in ops
+    assert [o.name for o in model.graph.output] == [graph.RAW_OUTPUT] and head.channels == 78
+    assert {p.key: p.value for p in model.metadata_props}["kpt_shape"] == "[4, 3]"   # still readable
+
+
+def test_a_graph_it_does_not_know_runs_as_exported(tmp_path, caplog):
+    path = fixed_output_model(tmp_path / "fixed.onnx", ANCHORS, POSE_META)
+    with caplog.at_level("INFO", "appliance.detect.model"):
+        det = Detector(path)
+    why = "not a YOLOv8-Pose head: the output is not the Concat of boxes, scores and keypoints"
+    assert det.raw_head is None and det.graph == f"the export's ({why})"
+    assert f"{path}: the export's graph runs as it is: {why}" in caplog.text
+
+
+def test_the_check_refuses_a_decode_that_differs(real_model):
+    """What the load-time check stands on: a wrong anchor grid or a changed tensor is refused."""
+    import onnxruntime as ort
+
+    data, head = graph.rewrite(real_model, 2, 4)
+    export = ort.InferenceSession(str(real_model), providers=["CPUExecutionProvider"])
+    lean = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
+    x = np.random.default_rng(1).random((1, 3, 192, 256), dtype=np.float32)
+    out, raw = export.run(None, {"images": x})[0], lean.run(None, {"images": x})[0]
+    assert head.check(out, raw, (192, 256)) is None
+    assert head.check(out, raw, (160, 288)) == "1008 anchors at (160, 288): not the levels (8, 16, 32)"
+    bent = raw.copy()
+    bent[0, 3, 500] += 4.0                          # one bin of one anchor's bottom side
+    assert head.check(out, bent, (192, 256)).startswith("decoded outputs differ from the export's by ")
+    assert graph.RawHead(8, 2, 4).check(out, raw, (192, 256)) == (
+        "raw output (1, 78, 1008) does not match the export's (1, 18, 1008)")
