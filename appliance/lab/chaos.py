@@ -15,9 +15,12 @@ time, dealt from a shuffled deck of the kinds (``faults``), so that each comes a
 Reported: crashes (the daemon exiting), WARNING/ERROR lines and tracebacks on its stderr (the
 most frequent), RSS over time (after a 30 s warm-up: first, last, min, max, drift), the rate of
 frame sets processed (stats key) outside faults, per fault kind the time from the fault's end
-to recovery (a live tool in a pose for camera faults, the next WATCHDOG=1 after SIGCONT, the
-rate back to 80 % of its median otherwise), the share of poses with a live tool outside faults,
-and the watchdog's gaps (the longest, and how many exceed 10 s, the unit's WatchdogSec).
+to recovery (a live tool in a pose for camera faults and after SIGCONT, the rate back to 80 %
+of its median otherwise), the share of poses with a live tool outside faults, and the
+watchdog's gaps (the longest, how many exceed 10 s, the unit's WatchdogSec, and when the first
+WATCHDOG=1 came after each SIGCONT). That last one is not a recovery: the daemon pings every
+half WatchdogSec on its own clock, so after a 2 s stop the next ping is due anywhere in the
+next 3 s (a ping due during the stop goes at once).
 """
 from __future__ import annotations
 
@@ -264,13 +267,10 @@ class Soak:
     def recovered(self, f: dict, rate_ok: float) -> float | None:
         """Seconds from the fault's end to recovery (None: not seen)."""
         end = f["end"]
-        if f["kind"] in ("view_gone", "array_gone"):
+        if f["kind"] in ("view_gone", "array_gone", "sigstop"):
             with self.watcher.lock:
                 live = [t for t, ok in self.watcher.poses if t > end and ok]
             return live[0] - end if live else None
-        if f["kind"] == "sigstop":
-            after = [t for t in self.notify.watchdog if t > end]
-            return after[0] - end if after else None
         with self.watcher.lock:
             ok = [t for t, s in self.watcher.stats if t > end and s.get("fps", 0) >= rate_ok]
         return max(0.0, ok[0] - end - 1.0) if ok else None      # stats come once a second
@@ -337,6 +337,8 @@ class Soak:
         calm_poses = [ok for t, ok in poses if t > t0 + WARMUP_S and not self.in_fault(t, 1.0)]
         wd = [t for t in self.notify.watchdog if t > t0]
         gaps = [b - a for a, b in zip(wd, wd[1:])]
+        cont = [next((t - f["end"] for t in wd if t > f["end"]), None) for f in self.faults if f["kind"] == "sigstop"]
+        cont = [x for x in cont if x is not None]
         rss = [r for t, r in self.rss if t >= WARMUP_S]
         return {
             "minutes": self.args.minutes, "config": str(self.args.config),
@@ -352,7 +354,9 @@ class Soak:
             "live_pose_share_outside_faults": round(sum(calm_poses) / len(calm_poses), 4) if calm_poses else None,
             "poses": len(poses),
             "watchdog": {"pings": len(wd), "max_gap_s": round(max(gaps), 2) if gaps else None,
-                         "gaps_over_unit_watchdog": sum(g > UNIT_WATCHDOG_S for g in gaps)},
+                         "gaps_over_unit_watchdog": sum(g > UNIT_WATCHDOG_S for g in gaps),
+                         "after_sigcont_s": {"median": round(statistics.median(cont), 2), "max": round(max(cont), 2)}
+                         if cont else None},
             "rss_mb": {"first": round(rss[0], 1), "last": round(rss[-1], 1), "min": round(min(rss), 1),
                        "max": round(max(rss), 1), "drift": round(rss[-1] - rss[0], 1),
                        # the second half's growth and a sample a minute: a plateau reached late and
@@ -399,5 +403,7 @@ def summary(report: dict) -> str:
         f"{share * 100:.1f} %" if share is not None else "  no poses outside faults",
         f"  RSS: {rss.get('first')} -> {rss.get('last')} MB (drift {rss.get('drift')} MB, max "
         f"{rss.get('max')}, second half +{rss.get('growth_second_half')}); watchdog: longest gap "
-        f"{report['watchdog']['max_gap_s']} s",
+        f"{report['watchdog']['max_gap_s']} s" + (
+            f", first ping after SIGCONT {wd['median']} s median, {wd['max']} s max (its period's phase)"
+            if (wd := report['watchdog'].get('after_sigcont_s')) else ""),
     ])
