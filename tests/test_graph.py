@@ -93,3 +93,16 @@ def test_the_check_refuses_a_decode_that_differs(real_model):
     assert head.check(out, bent, (192, 256)).startswith("decoded outputs differ from the export's by ")
     assert graph.RawHead(8, 2, 4).check(out, raw, (192, 256)) == (
         "raw output (1, 78, 1008) does not match the export's (1, 18, 1008)")
+
+
+def test_a_rewrite_that_breaks_leaves_the_export_running(real_model, monkeypatch):
+    """A graph the rewrite mis-reads (here: an error inside it) costs the speed, never the model."""
+    def broken(g):
+        raise IndexError("list index out of range")
+
+    monkeypatch.setattr(graph, "_split_convs", broken)
+    det = Detector(real_model)
+    assert det.raw_head is None
+    assert det.graph == "the export's (the rewrite failed: IndexError: list index out of range)"
+    _, frames = _dataset_frames("S4", 1)
+    assert det.detect(frames)[0]                                 # and it still finds what it sees

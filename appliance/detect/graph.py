@@ -241,14 +241,16 @@ def cpu_session(export, path: Path, nc: int, nk: int, input_hw: tuple[int, int],
     one random batch: ((session, graph bytes, RawHead), None), or (None, why the export's graph stays)."""
     try:
         graph, head = rewrite(path, nc, nk)
+        session = make_session(path, ["CPUExecutionProvider"], threads, spin, graph=graph)
+        probe = np.random.default_rng(0).random((batch or 2, 3, *input_hw), dtype=np.float32)
+        name = export.get_inputs()[0].name
+        why = head.check(export.run(None, {name: probe})[0], session.run(None, {name: probe})[0], input_hw)
     except ImportError:
         return None, "the onnx package is not installed"
     except NotRewritable as exc:
         return None, f"not a YOLOv8-Pose head: {exc}"
-    session = make_session(path, ["CPUExecutionProvider"], threads, spin, graph=graph)
-    probe = np.random.default_rng(0).random((batch or 2, 3, *input_hw), dtype=np.float32)
-    name = export.get_inputs()[0].name
-    why = head.check(export.run(None, {name: probe})[0], session.run(None, {name: probe})[0], input_hw)
+    except Exception as exc:    # a graph this module mis-reads must never keep a model from loading
+        return None, f"the rewrite failed: {type(exc).__name__}: {str(exc).strip()[:200]}"
     if why:
         return None, f"the rewrite is not the export: {why}"
     return (session, graph, head), None
