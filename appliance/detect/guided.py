@@ -52,11 +52,10 @@ set of grace for it. A search and a whole pass of every view run at once.
 """
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 
 from appliance.config import Detector as DetectorConfig
+from appliance.detect import follow as following
 from appliance.detect.model import Detection, Detector
 from appliance.detect.stage import model_counters
 from appliance.detect.windows import dedupe_tools, head_centre, inside, to_frame
@@ -226,9 +225,7 @@ class GuidedStage:
         if hasattr(self.detector, "refine_heads"):   # the graspers kept, in one head-model call
             # a followed wrist that landed within settle_px of where its crop was placed had
             # its crop where the second would be: only those that moved are read again
-            again = ([[i for i, (d, p) in enumerate(zip(ds, ps))
-                       if np.hypot(*(d.keypoints[WRIST] - p)) > self.settle_px]
-                      for ds, ps in zip(placed, starts)] if placed else [[] for _ in out])
+            again = following.moved(placed, starts, self.settle_px) if placed else [[] for _ in out]
             self.read_again += sum(map(len, again))
             both = [o + [placed[v][i] for i in a] for v, (o, a) in enumerate(zip(out, again))]
             self.detector.refine_heads(images, both)
@@ -238,7 +235,10 @@ class GuidedStage:
             out = [b[:len(o)] for b, o in zip(both, out)]
         if placed:
             radius = self.merge * min(self.detector.window_hw)
-            for v, found in enumerate(self._followed(images, placed, starts)):
+            kept = following.kept(images, placed, starts, self.gate * min(self.detector.window_hw),
+                                self.follow_min_peak)
+            self.followed += sum(map(len, kept))
+            for v, found in enumerate(kept):
                 if found:    # where another tool's window found this one too, that detection wins
                     out[v] = dedupe_tools(out[v] + found, radius)
         if self.pose_every != 1 and self._heads:
@@ -248,39 +248,13 @@ class GuidedStage:
         return out
 
     def _place(self, images, follow: list[tuple[int, int]]) -> tuple[list[list[Detection]], list[list[np.ndarray]]]:
-        """Per view the graspers of ``follow`` (tool, view) for the head model alone: first where
-        the last frame set's wrist and shaft project, then (this call) where it finds the wrist;
-        and per view the wrists they started from. Refined once more with the pose model's
-        graspers; see ``_followed``."""
-        out: list[list[Detection]] = [[] for _ in images]
-        for t, v in follow:
-            if images[v] is not None:
-                wrist, shaft = self._axes[t][v]
-                kp = np.array([wrist, wrist, wrist, shaft])
-                box = np.concatenate([wrist, wrist]) + [-40.0, -40.0, 40.0, 40.0]
-                out[v].append(Detection(GRASPER, 0.5, box, kp, np.array([0.0, 0.0, 1.0, 1.0])))
+        """Per view the graspers of ``follow`` (tool, view) for the head model alone, where it finds
+        them from where the last frame set's wrist and shaft project (follow.placed), and per view
+        the wrists they started from."""
+        out = following.placed(images, follow, self._axes)
         starts = [[d.keypoints[WRIST] for d in dets] for dets in out]
         self.detector.refine_heads(images, out)
         return out, starts
-
-    def _followed(self, images, placed: list[list[Detection]],
-                  starts: list[list[np.ndarray]]) -> list[list[Detection]]:
-        """The followed graspers as detections, their shaft points left out (kpt_conf 0: the
-        tracker's, not a measurement); a wrist found far from where the tool was, or off the
-        image, or a head the head model is unsure of (``follow_min_peak``), is not this tool."""
-        reach = self.gate * min(self.detector.window_hw)
-        out = []
-        for v, (dets, start) in enumerate(zip(placed, starts)):
-            fh, fw = images[v].shape[:2] if images[v] is not None else (0, 0)
-            out.append([dataclasses.replace(d, kpt_conf=np.array([0.9, 0.9, 0.9, 0.0]),
-                                            box=np.concatenate([d.keypoints[:3].min(axis=0) - 8,
-                                                                d.keypoints[:3].max(axis=0) + 8]))
-                        for d, p in zip(dets, start)
-                        if np.hypot(*(d.keypoints[WRIST] - p)) <= reach
-                        and not d.head_peak < self.follow_min_peak      # NaN: a model without peaks
-                        and 0 <= d.keypoints[WRIST, 0] < fw and 0 <= d.keypoints[WRIST, 1] < fh])
-            self.followed += len(out[v])
-        return out
 
     def _windows(self, images, full: list[int], windows: list[tuple[int, int]]) -> list[list[Detection]]:
         """The ``windows`` (tool, view) around the tracked tools, and the whole frame in the views
