@@ -95,14 +95,52 @@ def test_the_check_refuses_a_decode_that_differs(real_model):
         "raw output (1, 78, 1008) does not match the export's (1, 18, 1008)")
 
 
-def test_a_rewrite_that_breaks_leaves_the_export_running(real_model, monkeypatch):
+def test_a_rewrite_that_breaks_leaves_the_export_running(real_model, monkeypatch, tmp_path):
     """A graph the rewrite mis-reads (here: an error inside it) costs the speed, never the model."""
     def broken(g):
         raise IndexError("list index out of range")
 
+    _empty_cache(monkeypatch, tmp_path)
     monkeypatch.setattr(graph, "_split_convs", broken)
     det = Detector(real_model)
     assert det.raw_head is None
     assert det.graph == "the export's (the rewrite failed: IndexError: list index out of range)"
     _, frames = _dataset_frames("S4", 1)
     assert det.detect(frames)[0]                                 # and it still finds what it sees
+
+
+def _empty_cache(monkeypatch, tmp_path):
+    monkeypatch.delenv("CACHE_DIRECTORY", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    return tmp_path / "cache" / "easyvis" / "graphs"
+
+
+def test_the_rewrite_is_cached_and_later_loads_take_it_without_onnx(real_model, tmp_path):
+    """The first load rewrites and keeps the graph under the export's hash; the next process takes
+    it from there, checked, without importing onnx (its 20 MB)."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "cache"))
+    env.pop("CACHE_DIRECTORY", None)
+    code = ("import sys; from appliance.detect.model import Detector; "
+            f"d = Detector({str(real_model)!r}); print(d.graph, '|', 'onnx' in sys.modules)")
+    run = lambda: subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,  # noqa: E731
+                                 text=True, timeout=120).stdout.strip()
+    rewritten = "rewritten for the CPU (split convolutions, raw head), checked"
+    assert run() == f"{rewritten} | True"
+    assert [f.name.split("-")[0] for f in (tmp_path / "cache" / "easyvis" / "graphs").iterdir()] == ["easyvis"]
+    assert run() == f"{rewritten} | False"
+
+
+@pytest.mark.parametrize("bad", ["garbage", "the export"])
+def test_a_cached_graph_that_is_not_the_rewrite_is_made_again(real_model, monkeypatch, tmp_path, bad):
+    cache = _empty_cache(monkeypatch, tmp_path)
+    Detector(real_model)
+    (cached,) = cache.iterdir()
+    good = cached.read_bytes()
+    cached.write_bytes(b"not onnx" if bad == "garbage" else real_model.read_bytes())
+    det = Detector(real_model)
+    assert det.graph == "rewritten for the CPU (split convolutions, raw head), checked"
+    assert cached.read_bytes() == good

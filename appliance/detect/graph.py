@@ -17,13 +17,19 @@ batch (``RawHead.check``) before it uses it, so a head this does not know keeps 
 """
 from __future__ import annotations
 
+import hashlib
+import logging
+import os
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
+from appliance.cache import cache_dir
 from appliance.detect.onnx_model import make_session
+
+log = logging.getLogger("appliance.detect.model")
 
 RAW_OUTPUT = "easyvis_raw"
 LEVELS = (8, 16, 32)     # YOLOv8's P3-P5 strides (the check catches an export with other levels)
@@ -238,13 +244,31 @@ def _prune(g) -> None:
 def cpu_session(export, path: Path, nc: int, nk: int, input_hw: tuple[int, int], threads: int,
                 spin: bool, batch: int | None):
     """The rewritten graph on a CPU session, checked against ``export`` (the export's session) on
-    one random batch: ((session, graph bytes, RawHead), None), or (None, why the export's graph stays)."""
-    try:
-        graph, head = rewrite(path, nc, nk)
+    one random batch: ((session, graph bytes, RawHead), None), or (None, why the export's graph stays).
+
+    The rewrite is kept in the cache (appliance/cache.py) under the export's hash: a later load
+    takes it from there, without importing ``onnx`` (20 MB), and checks it all the same; one that
+    fails its check is made again."""
+    def checked(graph: bytes):
         session = make_session(path, ["CPUExecutionProvider"], threads, spin, graph=graph)
+        head = RawHead((int(session.get_outputs()[0].shape[1]) - nc - 3 * nk) // 4, nc, nk)
         probe = np.random.default_rng(0).random((batch or 2, 3, *input_hw), dtype=np.float32)
         name = export.get_inputs()[0].name
-        why = head.check(export.run(None, {name: probe})[0], session.run(None, {name: probe})[0], input_hw)
+        return session, head, head.check(export.run(None, {name: probe})[0],
+                                         session.run(None, {name: probe})[0], input_hw)
+
+    cached = _cache_file(path)
+    graph = _read(cached)
+    if graph is not None:
+        try:
+            session, head, why = checked(graph)
+            if not why:
+                return (session, graph, head), None
+        except Exception:       # not a graph any more (truncated, overwritten): made again below
+            pass
+    try:
+        graph, _ = rewrite(path, nc, nk)
+        session, head, why = checked(graph)
     except ImportError:
         return None, "the onnx package is not installed"
     except NotRewritable as exc:
@@ -253,4 +277,33 @@ def cpu_session(export, path: Path, nc: int, nk: int, input_hw: tuple[int, int],
         return None, f"the rewrite failed: {type(exc).__name__}: {str(exc).strip()[:200]}"
     if why:
         return None, f"the rewrite is not the export: {why}"
+    _write(cached, graph)
     return (session, graph, head), None
+
+
+def _cache_file(path: Path) -> Path | None:
+    try:
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+    except OSError:
+        return None
+    return cache_dir() / "graphs" / f"{path.stem}-{digest}.onnx"
+
+
+def _read(file: Path | None) -> bytes | None:
+    try:
+        return file.read_bytes() if file else None
+    except OSError:
+        return None
+
+
+def _write(file: Path | None, data: bytes) -> None:
+    """Into the cache if it can be written (a read-only one only costs the next load the rewrite)."""
+    if file is None:
+        return
+    try:
+        file.parent.mkdir(parents=True, exist_ok=True)
+        tmp = file.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_bytes(data)
+        os.replace(tmp, file)
+    except OSError as exc:
+        log.debug("%s: not cached (%s)", file, exc)

@@ -3,13 +3,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 
+from appliance.cache import cache_dir
 from appliance.config import ApplianceConfig
 from appliance.geometry.rig import Rig
 from appliance.render.scene import Look
@@ -27,11 +27,6 @@ class Clip:
     jpegs: list[list[bytes]]
     truths: list  # list[GroundTruth]
     fps: float
-
-
-def cache_dir() -> Path:
-    base = os.environ.get("CACHE_DIRECTORY") or os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "easyvis"
 
 
 def render_clip(cfg: ApplianceConfig, rig: Rig | None = None, frames: int | None = None,
