@@ -284,9 +284,9 @@ def cpu_session(export, path: Path, nc: int, nk: int, input_hw: tuple[int, int],
 def _cache_file(path: Path) -> Path | None:
     try:
         digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-    except OSError:
+        return cache_dir() / "graphs" / f"{path.stem}-{digest}.onnx"
+    except (OSError, RuntimeError):    # RuntimeError: no home to find a cache in
         return None
-    return cache_dir() / "graphs" / f"{path.stem}-{digest}.onnx"
 
 
 def _read(file: Path | None) -> bytes | None:
