@@ -5,7 +5,9 @@ Input: V BGR uint8 frames (OpenCV order, any size; 640x480 in the box trainer),
 in that view's image pixels. The model is an Ultralytics YOLOv8-Pose export,
 output ``[B, 4 + nc + 3K, A]``: cx, cy, w, h in input pixels, nc class scores
 already sigmoid-ed (no objectness), then per keypoint x, y in input pixels and
-an already sigmoid-ed confidence.
+an already sigmoid-ed confidence. On the CPU the export's graph is rewritten at load
+(graph.py, ``cpu_graph``): it then ends before the head's decode, and ``RawHead.decode`` gives
+the same columns for the candidates.
 
 Every present view is letterboxed (Ultralytics' LetterBox: linear resize,
 centred, grey 114 padding, BGR -> RGB, /255) into one preallocated
