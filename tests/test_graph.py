@@ -144,3 +144,21 @@ def test_a_cached_graph_that_is_not_the_rewrite_is_made_again(real_model, monkey
     det = Detector(real_model)
     assert det.graph == "rewritten for the CPU (split convolutions, raw head), checked"
     assert cached.read_bytes() == good
+
+
+def test_the_cache_keeps_the_newest_rewrites_of_a_model_name(real_model, monkeypatch, tmp_path):
+    import os
+
+    cache = _empty_cache(monkeypatch, tmp_path)
+    cache.mkdir(parents=True)
+    for i in range(4):           # rewrites of four earlier exports of this name, oldest first
+        old = cache / f"{real_model.stem}-{i:016x}.onnx"
+        old.write_bytes(b"old")
+        os.utime(old, (1000 + i, 1000 + i))
+    other = cache / f"{real_model.stem}-n-0000000000000000.onnx"    # another model whose name starts so
+    other.write_bytes(b"other")
+    Detector(real_model)
+    names = sorted(f.name for f in cache.iterdir())
+    assert len(names) == 4 and other.name in names              # another model's are not touched
+    assert f"{real_model.stem}-{2:016x}.onnx" in names and f"{real_model.stem}-{3:016x}.onnx" in names
+    assert f"{real_model.stem}-{0:016x}.onnx" not in names and f"{real_model.stem}-{1:016x}.onnx" not in names

@@ -296,8 +296,12 @@ def _read(file: Path | None) -> bytes | None:
         return None
 
 
+KEEP_PER_MODEL = 3      # rewrites of earlier exports of one model file name kept (a retrain, a rollback)
+
+
 def _write(file: Path | None, data: bytes) -> None:
-    """Into the cache if it can be written (a read-only one only costs the next load the rewrite)."""
+    """Into the cache if it can be written (a read-only one only costs the next load the rewrite);
+    of one model name's rewrites only the newest KEEP_PER_MODEL stay."""
     if file is None:
         return
     try:
@@ -305,5 +309,10 @@ def _write(file: Path | None, data: bytes) -> None:
         tmp = file.with_suffix(f".{os.getpid()}.tmp")
         tmp.write_bytes(data)
         os.replace(tmp, file)
+        stem = file.name.rsplit("-", 1)[0]
+        same = sorted(file.parent.glob(f"{stem}-{'[0-9a-f]' * 16}.onnx"), key=lambda f: f.stat().st_mtime,
+                      reverse=True)
+        for old in same[KEEP_PER_MODEL:]:
+            old.unlink(missing_ok=True)
     except OSError as exc:
         log.debug("%s: not cached (%s)", file, exc)
