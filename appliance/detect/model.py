@@ -44,7 +44,7 @@ import numpy as np
 
 from appliance.errors import ModelError
 from appliance.detect.boxes import Letterbox, nms, rect_input
-from appliance.detect.graph import cpu_session
+from appliance.detect.graph import cpu_session, release_freed
 from appliance.detect.head import HeadModel
 from appliance.detect.onnx_model import make_session, read_model_info
 from appliance.detect.runtime import onnxruntime
@@ -156,6 +156,8 @@ class Detector:
                              and info.batch is None else 0)
         self._narrow = (make_session(self.path, ["CPUExecutionProvider"], 1, False, graph=graph)
                         if self.narrow_calls else None)
+        if self.raw_head:
+            release_freed()             # what the export's session and the check held
         self.names = info.names
         self.nk = info.kpt_shape[0]
         self.rejected: Counter[str] = Counter()
