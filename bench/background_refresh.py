@@ -56,7 +56,7 @@ def bench(config: Path, seconds: float, detector: str, frames: int, timeout_s: f
     from appliance.pipeline.loop import Pipeline
     from appliance.publish.publisher import Publisher
     from appliance.publish.schema import BackgroundRequest
-    from appliance.service.daemon import limit_malloc_arenas
+    from appliance.memory import limit_malloc_arenas
     from appliance.sim.clip import render_clip
 
     limit_malloc_arenas()          # as `appliance run` does

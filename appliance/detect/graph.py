@@ -17,7 +17,6 @@ batch (``RawHead.check``) before it uses it, so a head this does not know keeps 
 """
 from __future__ import annotations
 
-import ctypes
 import hashlib
 import logging
 import os
@@ -280,16 +279,6 @@ def cpu_session(export, path: Path, nc: int, nk: int, input_hw: tuple[int, int],
         return None, f"the rewrite is not the export: {why}"
     _write(cached, graph)
     return (session, graph, head), None
-
-
-def release_freed() -> None:
-    """Give the load's freed memory back to the system, once the sessions are made: glibc keeps
-    what the export's session, the probe batch and the rewrite used (a fresh process with one
-    detector: 114 -> 93 MB, the export's graph alone 91)."""
-    try:
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):     # not glibc: nothing to give back this way
-        pass
 
 
 def _cache_file(path: Path) -> Path | None:

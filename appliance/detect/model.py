@@ -43,8 +43,9 @@ import cv2
 import numpy as np
 
 from appliance.errors import ModelError
+from appliance.memory import release_freed
 from appliance.detect.boxes import Letterbox, nms, rect_input
-from appliance.detect.graph import cpu_session, release_freed
+from appliance.detect.graph import cpu_session
 from appliance.detect.head import HeadModel
 from appliance.detect.onnx_model import make_session, read_model_info
 from appliance.detect.runtime import onnxruntime
@@ -139,12 +140,12 @@ class Detector:
         self.provider = self.session.get_providers()[0]
         # On the CPU, the export rewritten for ONNX Runtime's kernels and checked against it (graph.py);
         # raw_head: its layout, where it runs. graph: which graph runs, and why, for doctor.
-        self.raw_head, graph, self.graph = None, None, "the export's"
+        self.raw_head, rewritten, self.graph = None, None, "the export's"
         if cpu_graph and self.provider == "CPUExecutionProvider":
             lean, why = cpu_session(self.session, self.path, info.nc, info.kpt_shape[0], self.input_hw,
                                     int(threads), spin, info.batch)
             if lean:
-                self.session, graph, self.raw_head = lean
+                self.session, rewritten, self.raw_head = lean
                 self.graph = "rewritten for the CPU (split convolutions, raw head), checked"
             else:
                 self.graph = f"the export's ({why})"
@@ -154,7 +155,7 @@ class Detector:
         # (a fixed-batch export runs every call in chunks on the one session: no second one)
         self.narrow_calls = (int(narrow_calls) if self.provider == "CPUExecutionProvider" and threads > 1
                              and info.batch is None else 0)
-        self._narrow = (make_session(self.path, ["CPUExecutionProvider"], 1, False, graph=graph)
+        self._narrow = (make_session(self.path, ["CPUExecutionProvider"], 1, False, graph=rewritten)
                         if self.narrow_calls else None)
         if self.raw_head:
             release_freed()             # what the export's session and the check held

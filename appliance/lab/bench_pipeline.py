@@ -123,7 +123,7 @@ def _bench_config(config: Path, detector: str, fps: float | None, more=lambda cf
 
 
 def bench_one(config: Path, duration_s: float, detector: str, fps: float | None) -> dict:
-    from appliance.service.daemon import limit_malloc_arenas
+    from appliance.memory import limit_malloc_arenas
     from appliance.pipeline.loop import Pipeline
     from appliance.publish.publisher import Publisher
     from appliance.sim.clip import render_clip
@@ -200,7 +200,7 @@ def bench_naive_one(config: Path, duration_s: float, detector: str, fps: float |
 
     from appliance.lab.eval_reconstruction import pose_errors, pose_medians, score_poses
     from appliance.lab.naive import run_naive
-    from appliance.service.daemon import limit_malloc_arenas
+    from appliance.memory import limit_malloc_arenas
     from appliance.sim.clip import render_clip
 
     limit_malloc_arenas()

@@ -15,7 +15,6 @@ calibration that cannot work exits 78 (EX_CONFIG), which the unit does not resta
 """
 from __future__ import annotations
 
-import ctypes
 import logging
 import signal
 import sys
@@ -23,6 +22,7 @@ import time
 
 from appliance.config import ApplianceConfig
 from appliance.logs import setup_logging
+from appliance.memory import limit_malloc_arenas
 from appliance.service.notify import Notifier, Watchdog
 
 log = logging.getLogger("appliance.service.daemon")
@@ -92,17 +92,6 @@ class ViewLog:
             log.info("camera %s back in the frame sets", cam, extra={"CAMERA": cam})
             self.reported.discard(cam)
         self.seen_missing = now
-
-
-def limit_malloc_arenas(n: int = 2) -> None:
-    """At most ``n`` glibc malloc arenas, set before the pipeline's threads start. By default
-    each thread that allocates gets its own arena, and frames decoded in the decode pool are
-    freed by the detect thread: the 10-view soak's resident size kept creeping (+2.0 MB over
-    its second 5 minutes; with 2 arenas +0.34 MB, at the same rate). Not glibc: nothing."""
-    try:
-        ctypes.CDLL("libc.so.6").mallopt(-8, int(n))   # M_ARENA_MAX
-    except (OSError, AttributeError):
-        pass
 
 
 def refuse_open_network(cfg: ApplianceConfig) -> None:
